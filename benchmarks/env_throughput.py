@@ -148,10 +148,25 @@ def main(argv: list[str] | None = None) -> None:
     ours = f"ours_{args.terrain}"
     rows = []
 
+    config = {"terrain": args.terrain, "preprocess": list(envs), "env_steps": args.env_steps,
+              "physics_steps_per_env_step": PHYSICS_STEPS_PER_ENV_STEP, "repeats": args.repeats,
+              "actions": args.actions, "native_batch": args.native_batch}
+
+    def save(complete: bool) -> tuple[Path, list[str]]:
+        """Writes the rows so far (after every row: a run cut short keeps what it measured)."""
+        ratios = compute_ratios(rows)
+        targets = check_targets(rows, ratios, args.terrain)
+        notes = common.summary_notes(ratios, targets) + ([] if complete else ["PARTIAL: the run stopped early"])
+        path = common.write_results("env_throughput", info, rows, COLUMNS, out_dir=Path(args.out), notes=notes,
+                                    extra={"config": config, "ratios": ratios, "targets": targets,
+                                           "complete": complete})
+        return path, notes
+
     def record(measure: str, model: str, n: int, row: dict[str, Any]) -> None:
         rows.append({"measure": measure, "model": model, "num_envs": n, **row})
         rate = f"{row['physics_steps_per_s']:>14,.0f} physics steps/s" if row["status"] == "ok" else row["error"]
         print(f"{measure:16s} {n:6d} envs: {row['status']:3s} {rate}", flush=True)
+        save(complete=False)
 
     for n in env_counts:
         for name, env in envs.items():
@@ -170,15 +185,8 @@ def main(argv: list[str] | None = None) -> None:
                **physics_throughput.native_steps_per_second(envs[first].mj_model, "stand", args.native_batch,
                                                             physics_steps, args.repeats)})
 
-    ratios = compute_ratios(rows)
-    targets = check_targets(rows, ratios, args.terrain)
-    notes = common.summary_notes(ratios, targets)
+    path, notes = save(complete=True)
     print("\n".join(notes))
-    config = {"terrain": args.terrain, "preprocess": list(envs), "env_steps": args.env_steps,
-              "physics_steps_per_env_step": PHYSICS_STEPS_PER_ENV_STEP, "repeats": args.repeats,
-              "actions": args.actions, "native_batch": args.native_batch}
-    path = common.write_results("env_throughput", info, rows, COLUMNS, out_dir=Path(args.out),
-                                extra={"config": config, "ratios": ratios, "targets": targets}, notes=notes)
     print(f"wrote {path}")
 
 

@@ -131,7 +131,20 @@ def main(argv: list[str] | None = None) -> None:
     if episode_length <= 0:
         parser.error("--episode-length must be positive")
 
+    config = {"terrain": args.terrain, "preprocess": args.preprocess, "timesteps": timesteps, "chunks": args.chunks,
+              "episode_length": episode_length, "seed": args.seed,
+              "physics_steps_per_env_step": PHYSICS_STEPS_PER_ENV_STEP}
     rows = []
+
+    def save(complete: bool) -> tuple[Path, list[str]]:
+        """Writes the rows so far (after every algorithm: a run cut short keeps what it measured)."""
+        ratios, targets = check_targets(rows)
+        notes = common.summary_notes(ratios, targets) + ([] if complete else ["PARTIAL: the run stopped early"])
+        path = common.write_results("train_throughput", info, rows, COLUMNS, out_dir=Path(args.out), notes=notes,
+                                    extra={"config": config, "ratios": ratios, "targets": targets,
+                                           "complete": complete})
+        return path, notes
+
     for algo in algos:
         row = {"algo": algo, "num_envs": num_envs, **common.unless_out_of_memory(
             lambda: measure_training(algo, env, num_envs, timesteps, args.chunks, episode_length, args.seed))}
@@ -143,15 +156,10 @@ def main(argv: list[str] | None = None) -> None:
         else:
             print(f"{algo:9s} {num_envs} envs: {row['status']} {row['error']}", flush=True)
         common.free_device_memory()
+        save(complete=False)
 
-    ratios, targets = check_targets(rows)
-    notes = common.summary_notes(ratios, targets)
+    path, notes = save(complete=True)
     print("\n".join(notes))
-    config = {"terrain": args.terrain, "preprocess": args.preprocess, "timesteps": timesteps, "chunks": args.chunks,
-              "episode_length": episode_length, "seed": args.seed,
-              "physics_steps_per_env_step": PHYSICS_STEPS_PER_ENV_STEP}
-    path = common.write_results("train_throughput", info, rows, COLUMNS, out_dir=Path(args.out),
-                                extra={"config": config, "ratios": ratios, "targets": targets}, notes=notes)
     print(f"wrote {path}")
 
 

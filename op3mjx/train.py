@@ -6,7 +6,8 @@ CLI::
         --timesteps 20000000 --seed 0 --out runs/ppo_wavelet_paper_s0 \\
         [--set learning_rate=1e-3 --set env.step_length=0.02 --set net.policy_hidden_layer_sizes=64,64] \\
         [--episode-steps 50] [--eval-episodes 64] [--checkpoint-every 10] [--num-evals 20] [--resume] \\
-        [--randomize [--set env.randomization.kp_scale=0.8,1.2]] [--set env.scenario=vibrating]
+        [--randomize [--set env.randomization.kp_scale=0.8,1.2]] [--set env.scenario=vibrating] \
+        [--time-budget 300]
 
     python -m op3mjx.train --algo trpo --list-keys      # every --set key with its type and default
 
@@ -139,6 +140,9 @@ class RunConfig:
       learning curve then comes from the training episodes). ppo_brax always evaluates (with
       train_eval_envs or eval_episodes envs).
     eval_episodes / eval_seed: the final deterministic evaluation (`op3mjx.rollout.evaluate`).
+    time_budget_s: the training loop stops (with a checkpoint) at its first stop after this many seconds and
+      the run is then evaluated and saved as if complete, with `stopped_by_time_budget` in the summary;
+      `--resume` continues it towards `timesteps`. Not part of the run's identity.
     """
 
     algo: str
@@ -159,6 +163,7 @@ class RunConfig:
     train_eval_envs: int = 0
     eval_seed: int = EVAL_SEED
     randomize: bool = False  # per-env domain randomisation (op3mjx.randomize), default ranges
+    time_budget_s: float | None = None  # stop training after this wall-clock (s, compile included); not ppo_brax
 
 
 @dataclasses.dataclass(frozen=True)
@@ -438,6 +443,13 @@ def validate(config: RunConfig) -> Plan:
         raise RunConfigError(f"resume must be a bool, got {cfg.resume!r}")
     if not isinstance(cfg.randomize, bool):
         raise RunConfigError(f"randomize must be a bool, got {cfg.randomize!r}")
+    budget = cfg.time_budget_s
+    if budget is not None and (isinstance(budget, bool) or not isinstance(budget, numbers.Real)
+                               or not math.isfinite(budget) or budget <= 0):
+        raise RunConfigError(f"time_budget_s (--time-budget) must be a positive number of seconds, got {budget!r}")
+    if budget is not None and algo not in LOOP_ALGOS:
+        raise RunConfigError(f"--time-budget needs one of our training loops ({', '.join(LOOP_ALGOS)}); "
+                             f"brax's ppo.train ({algo}) cannot stop early")
 
     # algorithm hyperparameters
     config_cls = ALGORITHMS[algo].config_cls
@@ -654,6 +666,8 @@ def to_argv(config: RunConfig) -> list[str]:
             argv += ["--set", f"{prefix}{k}={_cli_value(v)}"]
     if c.randomize:
         argv.append("--randomize")
+    if c.time_budget_s is not None:
+        argv += ["--time-budget", repr(float(c.time_budget_s))]
     if c.resume:
         argv.append("--resume")
     return argv
@@ -1062,7 +1076,8 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
     if cfg.algo in LOOP_ALGOS:
         kwargs.update(num_evals=cfg.num_evals, run_evals=cfg.train_eval_envs > 0,
                       num_eval_envs=max(cfg.train_eval_envs, 1), checkpoint_dir=str(out / CHECKPOINT_SUBDIR),
-                      checkpoint_every=cfg.checkpoint_every, resume=True, max_to_keep=MAX_CHECKPOINTS)
+                      checkpoint_every=cfg.checkpoint_every, resume=True, max_to_keep=MAX_CHECKPOINTS,
+                      time_budget_s=cfg.time_budget_s)
     else:
         if cfg.checkpoint_every is not None:
             _log("ppo_brax does not checkpoint (no exact resume): --checkpoint-every is ignored")
@@ -1103,6 +1118,8 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
         "format": FORMAT, "completed_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "algo": cfg.algo, "preprocess": cfg.preprocess, "terrain": cfg.terrain, "num_envs": cfg.num_envs,
         "seed": cfg.seed, "requested_timesteps": cfg.timesteps, "env_steps": env_steps,
+        "time_budget_s": cfg.time_budget_s,
+        "stopped_by_time_budget": bool(final_metrics.get("stopped_by_time_budget", False)),
         "physics_steps": env_steps * PHYSICS_STEPS_PER_ENV_STEP, "updates": env_steps // plan.steps_per_update,
         "sessions": session + 1, "resumed_from_env_steps": state.start_env_steps,
         "env_steps_this_session": trained,
@@ -1179,6 +1196,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-evals", type=int, default=20, help="progress points (reports/evals) over training")
     p.add_argument("--train-eval-envs", type=int, default=0,
                    help="envs of brax's evaluator at each progress point (0: off; ppo_brax always evaluates)")
+    p.add_argument("--time-budget", type=float, default=None, metavar="SECONDS",
+                   help="stop training after SECONDS of wall-clock (compile included), then evaluate and save "
+                        "as usual; --resume continues it (not for ppo_brax)")
     p.add_argument("--randomize", action="store_true",
                    help="per-env domain randomisation (op3mjx.randomize; ranges: --set env.randomization.<field>)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -1204,7 +1224,8 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
                      algo_overrides=tuple(algo), env_overrides=tuple(env), net_overrides=tuple(net),
                      episode_steps=args.episode_steps, eval_episodes=args.eval_episodes,
                      checkpoint_every=args.checkpoint_every, num_evals=args.num_evals,
-                     train_eval_envs=args.train_eval_envs, eval_seed=args.eval_seed, randomize=args.randomize)
+                     train_eval_envs=args.train_eval_envs, eval_seed=args.eval_seed, randomize=args.randomize,
+                     time_budget_s=args.time_budget)
 
 
 def main(argv: list[str] | None = None) -> int:

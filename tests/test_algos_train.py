@@ -247,3 +247,21 @@ def test_training_chunk_compiles_once_over_many_chunks(monkeypatch):
     assert [h[1] for h in history] == [2, 4, 6, 8]  # 4 chunks (num_evals counts the one at step 0)
     # One trace for the metric structure (eval_shape) + one for the chunk's single compile.
     assert len(traces) == 2, len(traces)
+
+
+def test_time_budget_stops_early_with_a_checkpoint_and_resume_finishes(tmp_path):
+    """A budget already spent after the first chunk: the loop stops there (one budget chunk of
+    ceil(total / BUDGET_CHUNKS) updates), checkpoints it, and a resume without a budget runs the rest."""
+    from op3mjx.algos import loop
+    cfg = ALGORITHMS["a2c"].config_cls(**probe.PROBE_HPARAMS["a2c"])
+    per_update = probe.PROBE_COMMON["num_envs"] * cfg.unroll_length
+    total = 2 * loop.BUDGET_CHUNKS  # budget chunks of 2 updates
+    ckpt = str(tmp_path / "ckpt")
+    _, _, history = probe.train_probe("a2c", total * per_update, num_evals=1, checkpoint_dir=ckpt,
+                                      time_budget_s=1e-9)
+    assert [h[1] for h in history] == [2]
+    assert sorted(int(d) for d in os.listdir(ckpt) if d.isdigit()) == [2]
+    _, _, rest = probe.train_probe("a2c", total * per_update, num_evals=1, checkpoint_dir=ckpt, resume=True)
+    assert [h[1] for h in rest] == [total]
+    with pytest.raises(ValueError, match="time_budget_s"):
+        probe.train_probe("a2c", total * per_update, time_budget_s=0.0)

@@ -51,6 +51,11 @@ def test_env_throughput(tmp_path, compile_cache):
     assert set(result["ratios"]) == {"env_raw/mjx_ours@2", "env_raw/native_ours@2", "mjx_ours/native_ours@2"}
     assert result["targets"] == []  # none measured at 2 envs
     assert result["config"]["env_steps"] == 1
+    assert result["complete"] is True and "PARTIAL" not in (tmp_path / f"{path_stem(result)}.md").read_text()
+
+
+def path_stem(result):
+    return f"{result['info']['date'][:10]}_{common.card_slug(result['info'])}_{result['benchmark']}"
 
 
 def test_profile_env_step(tmp_path, compile_cache):

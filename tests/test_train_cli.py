@@ -206,6 +206,9 @@ BAD_INPUT = [
     (["--set", "oops"], r"KEY=VALUE"),
     (["--algo", "trpo", "--set", "vf_minibatches=3"], r"vf_minibatches=3"),
     (["--algo", "a2c", "--set", "rms_decay=2"], r"rms_decay must be in \[0, 1\]"),
+    (["--time-budget", "0"], r"--time-budget.*positive"),
+    (["--time-budget", "nan"], r"--time-budget.*positive"),
+    (["--algo", "ppo_brax", "--time-budget", "60"], r"--time-budget needs one of our training loops"),
     (["--algo", "ppo_brax", "--num-envs", "6"], r"num_envs=6 must be divisible by num_minibatches=4"),
     (["--algo", "ppo_brax", "--set", "batch_size=1", "--set", "num_minibatches=2"], r"batch_size x num_minibatches"),
 ]

@@ -232,9 +232,14 @@ def _to_devices(tree, devices):
     return jax.device_put(tree, sharding)
 
 
+BUDGET_CHUNKS = 50  # with a time budget, the host loop stops at least this often over a run
+
+
 def _schedule(start: int, total: int, num_evals: int,
-              checkpoint_every: Optional[int]) -> Tuple[list, set]:
-    """Chunk boundaries in (start, total] and the subset that are evals."""
+              checkpoint_every: Optional[int],
+              budget_every: Optional[int] = None) -> Tuple[list, set]:
+    """Chunk boundaries in (start, total] and the subset that are evals
+    (plus every ``budget_every`` updates, where a time budget is checked)."""
     evals = set()
     if num_evals == 1:
         evals.add(total)
@@ -244,6 +249,8 @@ def _schedule(start: int, total: int, num_evals: int,
     points = set(e for e in evals)
     if checkpoint_every:
         points.update(range(checkpoint_every, total + 1, checkpoint_every))
+    if budget_every:
+        points.update(range(budget_every, total + 1, budget_every))
     points.add(total)
     return sorted(p for p in points if start < p <= total), evals
 
@@ -311,6 +318,7 @@ def train(
     checkpoint_every: Optional[int] = None,
     resume: bool = False,
     max_to_keep: Optional[int] = 3,
+    time_budget_s: Optional[float] = None,
     **hyperparams: Any,
 ):
     """Train ``algorithm`` on ``environment`` (see module docstring).
@@ -337,12 +345,20 @@ def train(
       checkpoint_dir / checkpoint_every / resume / max_to_keep: see module
         docstring; ``checkpoint_every`` is in updates (None: at eval points
         and at the end).
+      time_budget_s: stop at the first chunk boundary after this many
+        seconds of the host loop (its first chunk's compile included), with
+        a checkpoint there; the host loop then stops every
+        ``ceil(total_updates / BUDGET_CHUNKS)`` updates too, so it overshoots
+        by at most one such chunk.  None: run all updates.
 
     Returns:
       ``(make_policy, (normalizer_params, policy_params, value_params),
       metrics)``; ``metrics`` is the last progress dict (with
-      ``'env_steps'`` and ``'update_step'``).
+      ``'env_steps'`` and ``'update_step'``; ``'stopped_by_time_budget'``
+      when ``time_budget_s`` ended it early).
     """
+    if time_budget_s is not None and not time_budget_s > 0:
+        raise ValueError(f"time_budget_s must be > 0 seconds, got {time_budget_s}")
     if isinstance(algorithm, str):
         if algorithm not in ALGORITHM_SPECS:
             raise ValueError(f"unknown algorithm {algorithm!r}; "
@@ -435,7 +451,7 @@ def train(
         ts_host, metrics = _host_loop(
             step_fn, devices, ts_host, env_host, total_updates, steps_per_update,
             num_evals, checkpoint_every, checkpointer, meta, evaluator,
-            make_policy, progress_fn, policy_params_fn)
+            make_policy, progress_fn, policy_params_fn, time_budget_s)
     finally:
         if checkpointer is not None:
             checkpointer.close()
@@ -515,8 +531,9 @@ def _chunk_metrics(msum, ssum, n: int, dt: float, steps_per_update: int,
 def _host_loop(step_fn, devices, ts_host, env_host, total_updates: int,
                steps_per_update: int, num_evals: int,
                checkpoint_every: Optional[int], checkpointer, meta, evaluator,
-               make_policy, progress_fn, policy_params_fn):
-    """Run chunks up to ``total_updates``; checkpoint / eval / report."""
+               make_policy, progress_fn, policy_params_fn, time_budget_s=None):
+    """Run chunks up to ``total_updates`` (or the time budget); checkpoint / eval / report."""
+    t_loop = time.time()
     ndev = len(devices)
     start = int(ts_host.update_step)
     ts_dev, env_dev = _to_devices((_replicate(ts_host, ndev), _split_envs(env_host, ndev)), devices)
@@ -528,8 +545,10 @@ def _host_loop(step_fn, devices, ts_host, env_host, total_updates: int,
     chunk = jax.pmap(functools.partial(training_chunk, step_fn, zeros),
                      axis_name=AXIS, devices=devices, donate_argnums=(0, 1))
 
+    budget_every = (math.ceil(total_updates / BUDGET_CHUNKS)
+                    if time_budget_s is not None else None)
     boundaries, eval_points = _schedule(start, total_updates, num_evals,
-                                        checkpoint_every)
+                                        checkpoint_every, budget_every)
     metrics: Dict[str, Any] = {"env_steps": start * steps_per_update,
                                "update_step": start}
     if evaluator is not None and num_evals > 1 and start == 0:
@@ -561,12 +580,20 @@ def _host_loop(step_fn, devices, ts_host, env_host, total_updates: int,
         policy_params_fn(env_steps, make_policy, params_host)
         # Report before checkpointing: a kill in between then leaves a report past the latest
         # checkpoint (which a resume redoes and replaces), never a checkpoint without its report.
+        over_budget = (time_budget_s is not None and current < total_updates
+                       and time.time() - t_loop >= time_budget_s)
+        if over_budget:
+            metrics["stopped_by_time_budget"] = True
         progress_fn(env_steps, metrics)
-        if checkpointer is not None and _checkpoint_due(
-                current, total_updates, eval_points, checkpoint_every):
+        if checkpointer is not None and (over_budget or _checkpoint_due(
+                current, total_updates, eval_points, checkpoint_every)):
             checkpointer.save(current, {"train_state": ts_host,
                                         "env_state": _merge_envs(env_dev)},
                               dict(meta, update_step=current, env_steps=env_steps))
+        if over_budget:
+            logging.info("time budget of %.0f s reached at update %d of %d",
+                         time_budget_s, current, total_updates)
+            break
 
     if boundaries:
         _assert_replicated(ts_dev)

@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# Runs benchmark / training commands one after another inside one device call, each under its own time
+# limit, so one slow step cannot eat the rest; results land in $OUT (the device tool's folder) as one
+# tarball plus the log.  Usage (from the repo root, wheels installed as benchmarks/README.md says):
+#   bash benchmarks/gpu_call.sh LIMIT_S "python -m benchmarks.env_throughput ... --out \$RES/env" [LIMIT_S CMD ...]
+# $RES is a scratch results folder; the command strings are run with bash -c.
+set -u
+OUT=${OUT:?set OUT to the folder whose files come back}
+export RES=${RES:-/tmp/op3mjx_results}
+mkdir -p "$RES"
+export PYTHONUNBUFFERED=1
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$RES/gpu.txt"
+while [ $# -ge 2 ]; do
+  limit=$1; cmd=$2; shift 2
+  echo "=== [$(date +%T)] (limit ${limit}s) $cmd"
+  t0=$(date +%s)
+  timeout --signal=INT --kill-after=10 "$limit" bash -c "$cmd" 2>&1 | grep -v -e "import warp" -e "mujoco_warp" -e "JAXopt" -e "warnings.warn"
+  echo "=== rc=${PIPESTATUS[0]} after $(( $(date +%s) - t0 )) s"
+done 2>&1 | tee "$RES/log.txt"
+tar -czf "$OUT/results.tar.gz" -C "$RES" .
+cp "$RES/log.txt" "$OUT/log.txt"
