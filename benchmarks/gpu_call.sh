@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Runs benchmark / training commands one after another inside one device call, each under its own time
 # limit, so one slow step cannot eat the rest; results land in $OUT (the device tool's folder) as one
-# tarball plus the log.  Usage (from the repo root, wheels installed as benchmarks/README.md says):
+# tarball (rewritten after every command) plus the log.  Usage (from the repo root, wheels installed as
+# benchmarks/README.md says):
 #   bash benchmarks/gpu_call.sh LIMIT_S "python -m benchmarks.env_throughput ... --out \$RES/env" [LIMIT_S CMD ...]
 # $RES is a scratch results folder; the command strings are run with bash -c.
 set -u
@@ -16,6 +17,6 @@ while [ $# -ge 2 ]; do
   t0=$(date +%s)
   timeout --signal=INT --kill-after=10 "$limit" bash -c "$cmd" 2>&1 | grep -v -e "import warp" -e "mujoco_warp" -e "JAXopt" -e "warnings.warn"
   echo "=== rc=${PIPESTATUS[0]} after $(( $(date +%s) - t0 )) s"
-done 2>&1 | tee "$RES/log.txt"
-tar -czf "$OUT/results.tar.gz" -C "$RES" .
-cp "$RES/log.txt" "$OUT/log.txt"
+  # after every command, so a call cut off by its own limit still brings back what was done
+  tar -czf "$OUT/results.tar.gz.tmp" -C "$RES" --exclude=log.txt . && mv "$OUT/results.tar.gz.tmp" "$OUT/results.tar.gz"
+done 2>&1 | tee "$RES/log.txt" "$OUT/log.txt"
