@@ -1,0 +1,156 @@
+"""Can this gait generator cross a staircase at all when it knows where the edges are? An oracle search.
+
+The learned controller sees only the trunk accelerometer. This oracle sees the true trunk x and the
+platform edges: it walks with a `cruise` setting of the six policy parameters and switches to a `climb`
+setting for each gait step that starts with the next up-step edge between `near` and `far` m ahead of the
+trunk. Random search over (cruise, climb, near, far) in native MuJoCo (`op3mjx.evaluate.run_episode`, the
+env's episode rules), counting crossings from several start offsets. Reading: if the best oracle crosses
+reliably, the gait can do the task and a policy must get the edge timing from the accelerometer; if it
+cannot, no policy over these six parameters can either (see `constant_gait_search` for the constant case).
+
+On paper_x4 (2026-12-15, this repo's CPU; results/oracle_gait_search/paper_x4.json): 1200 uniform samples,
+then two rounds of perturbations, gave a schedule that crosses from 31 of 41 start offsets in -5..5 cm
+(76%; 18 of 21 on a coarser grid) with about 2 climb steps per episode (foot_height 0.087 m, x_move
+0.06 m, hip_pitch_offset 10.7 deg, swing 0.05 m, from 5.8-15 cm before each up-step edge), while the same
+cruise gait without climbing crosses from none. So the six parameters can carry the robot over paper_x4
+about 80% of the time, but only with the climbs timed to the edges, which the paper's state (one step's
+accelerometer window and the last action) does not show before the foot meets the edge.
+
+    python -m experiments.oracle_gait_search --terrain paper_x4 --samples 1000 --out /tmp/oracle.json
+    python -m experiments.oracle_gait_search --around /tmp/oracle.json --samples 300 --out /tmp/oracle_refined.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from op3mjx import deploy, evaluate, gait, scene
+from op3mjx.env import EnvConfig
+
+POLICY_DIR = Path(__file__).resolve().parent.parent / "assets" / "policies" / "ppo_paper_x4"  # gait mapping only
+
+
+class OracleSchedule:
+    """A stand-in for `deploy.Policy` in `evaluate.run_episode`: chooses each gait step's six parameters from
+    the true trunk x (read from the episode's MjData, which it gets through the frame callback)."""
+
+    def __init__(self, policy: deploy.Policy, terrain: scene.TerrainConfig, cruise: np.ndarray,
+                 climb: np.ndarray, near: float, far: float):
+        self.policy, self.cruise, self.climb, self.near, self.far = policy, cruise, climb, near, far
+        self.base_gait, self.period_time = policy.base_gait, policy.period_time
+        heights = (0.0,) + terrain.heights + (0.0,)
+        self.up_edges = [x for x, h0, h1 in zip(terrain.platform_edges, heights[:-1], heights[1:]) if h1 > h0]
+        self.data = None
+        self.climb_steps = 0
+
+    def frame(self, model, data, step) -> None:
+        self.data = data
+
+    def act(self, window, current_gait=None, swing_flag=1.0) -> deploy.GaitCommand:
+        x = float(self.data.qpos[0])
+        ahead = [e - x for e in self.up_edges if e - x > -0.05]
+        climbing = bool(ahead) and self.near <= ahead[0] <= self.far
+        self.climb_steps += climbing
+        values = self.climb if climbing else self.cruise
+        return self.policy.command(self.policy.values_to_action(values))
+
+
+def bounds() -> tuple[np.ndarray, np.ndarray]:
+    names = gait.POLICY_PARAM_NAMES
+    return (np.array([gait.POLICY_PARAM_BOUNDS[n][0] for n in names]),
+            np.array([gait.POLICY_PARAM_BOUNDS[n][1] for n in names]))
+
+
+def sample_candidate(rng: np.random.Generator, default: np.ndarray) -> dict:
+    """cruise: the default gait with x_move in [0.02, 0.05] m; climb: uniform in the bounds with foot_height
+    >= 0.06 m; near/far: a window of 0-0.25 m ahead of the trunk."""
+    lo, hi = bounds()
+    names = gait.POLICY_PARAM_NAMES
+    cruise = default.copy()
+    cruise[names.index("x_move")] = rng.uniform(0.02, 0.05)
+    climb = lo + rng.random(len(names)) * (hi - lo)
+    climb[names.index("foot_height")] = rng.uniform(0.06, hi[names.index("foot_height")])
+    near = rng.uniform(0.0, 0.15)
+    return {"cruise": cruise, "climb": climb, "near": near, "far": near + rng.uniform(0.03, 0.12)}
+
+
+def perturb_candidate(rng: np.random.Generator, best: dict, sigma: float) -> dict:
+    """A Gaussian perturbation (sigma x each range) of a result row, clipped to the bounds."""
+    lo, hi = bounds()
+    names = gait.POLICY_PARAM_NAMES
+
+    def jitter(values: dict) -> np.ndarray:
+        v = np.array([values[n] for n in names]) + rng.normal(size=len(names)) * sigma * (hi - lo)
+        return np.clip(v, lo, hi)
+
+    cruise = np.array([best["cruise"][n] for n in names])
+    cruise[names.index("x_move")] = jitter(best["cruise"])[names.index("x_move")]
+    near = float(np.clip(best["near_m"] + rng.normal() * sigma * 0.15, 0.0, 0.2))
+    far = float(max(near + 0.02, best["far_m"] + rng.normal() * sigma * 0.15))
+    return {"cruise": cruise, "climb": jitter(best["climb"]), "near": near, "far": far}
+
+
+def evaluate_candidate(policy, model, config: EnvConfig, candidate: dict, offsets) -> dict:
+    terrain = scene.get_terrain(config.terrain)
+    crossed, reached, climbs = 0, [], 0
+    for x0 in offsets:
+        oracle = OracleSchedule(policy, terrain, candidate["cruise"], candidate["climb"], candidate["near"],
+                                candidate["far"])
+        ep = evaluate.run_episode(oracle, model, config, float(x0), frame_callback=oracle.frame)
+        crossed += bool(ep.success)
+        reached.append(float(oracle.data.qpos[0]))
+        climbs += oracle.climb_steps
+    names = gait.POLICY_PARAM_NAMES
+    return {"cruise": dict(zip(names, map(float, candidate["cruise"]))),
+            "climb": dict(zip(names, map(float, candidate["climb"]))),
+            "near_m": float(candidate["near"]), "far_m": float(candidate["far"]),
+            "crossed": crossed, "episodes": len(offsets), "mean_x_at_end_m": float(np.mean(reached)),
+            "climb_steps_per_episode": climbs / len(offsets)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--terrain", default="paper_x4", choices=tuple(scene.TERRAIN_PRESETS))
+    p.add_argument("--samples", type=int, default=60)
+    p.add_argument("--offsets", default="-0.04,-0.02,0,0.02,0.04",
+                   help="start x offsets (m), comma-separated (a leading minus needs --offsets=...)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--around", help="a JSON file this script wrote: perturb its best result instead of sampling")
+    p.add_argument("--sigma", type=float, default=0.1, help="with --around: perturbation, x each range")
+    p.add_argument("--out", help="JSON file for the results (sorted, best first)")
+    args = p.parse_args(argv)
+    if args.samples < 1:
+        p.error("--samples must be >= 1")
+    offsets = [float(v) for v in args.offsets.split(",")]
+    policy = deploy.Policy.load(POLICY_DIR)
+    config = EnvConfig(terrain=args.terrain, preprocess=policy.preprocessing)
+    model = scene.build_model(scene.get_terrain(args.terrain), config.sim)
+    default = policy.action_to_values(np.zeros(policy.action_size))
+    rng = np.random.default_rng(args.seed)
+    around = json.loads(Path(args.around).read_text())["results"][0] if args.around else None
+    t0, results = time.time(), []
+    for i in range(args.samples):
+        candidate = perturb_candidate(rng, around, args.sigma) if around else sample_candidate(rng, default)
+        results.append(evaluate_candidate(policy, model, config, candidate, offsets))
+        best = max(results, key=lambda r: (r["crossed"], r["mean_x_at_end_m"]))
+        print(f"[{i + 1}/{args.samples}] crossed {results[-1]['crossed']}/{len(offsets)}; best so far "
+              f"{best['crossed']}/{len(offsets)} ({time.time() - t0:.0f} s)", flush=True)
+    results.sort(key=lambda r: (-r["crossed"], -r["mean_x_at_end_m"]))
+    report = {"terrain": args.terrain, "offsets": offsets, "seed": args.seed, "samples": args.samples,
+              "around": around, "sigma": args.sigma if around else None,
+              "seconds": time.time() - t0, "results": results}
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(report, indent=1))
+    print(json.dumps(results[0], indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

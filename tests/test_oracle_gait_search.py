@@ -1,0 +1,64 @@
+"""experiments.oracle_gait_search: the oracle climbs only in its window before an up-step edge, and on
+paper_x4 the climbs are what carry the robot over (the same cruise gait without them falls at the first edge)."""
+
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from experiments import oracle_gait_search as og
+from op3mjx import deploy, gait, scene
+from op3mjx.env import EnvConfig
+
+NAMES = gait.POLICY_PARAM_NAMES
+X4 = scene.get_terrain("paper_x4")
+
+
+@pytest.fixture(scope="module")
+def policy():
+    return deploy.Policy.load(og.POLICY_DIR)
+
+
+def oracle_setting(policy, near=0.058, far=0.151):
+    """The best schedule of results/oracle_gait_search/paper_x4.json, rounded."""
+    cruise = policy.action_to_values(np.zeros(policy.action_size))
+    cruise[NAMES.index("x_move")] = 0.0365
+    climb = np.array([0.05, 0.0872, 0.0373, 0.06, 0.0151, 0.1869])
+    return {"cruise": cruise, "climb": climb, "near": near, "far": far}
+
+
+def test_climbs_only_inside_the_window_before_up_edges(policy):
+    s = oracle_setting(policy, near=0.05, far=0.15)
+    oracle = og.OracleSchedule(policy, X4, s["cruise"], s["climb"], s["near"], s["far"])
+    # paper_x4 steps: +2.0 cm at 0.25, down at 0.50 and 0.75, up at 1.00, down at 1.25 (m)
+    assert oracle.up_edges == pytest.approx([0.25, 1.0])
+    for x, climbs in ((0.0, False), (0.12, True), (0.19, True), (0.22, False), (0.45, False), (0.9, True)):
+        oracle.frame(None, SimpleNamespace(qpos=np.array([x])), 0)
+        values = oracle.act(np.zeros((128, 3))).values
+        np.testing.assert_allclose(values, s["climb"] if climbs else s["cruise"], atol=1e-6, err_msg=str(x))
+    assert oracle.climb_steps == 3
+
+
+def test_timed_climbs_cross_x4_where_the_cruise_gait_falls(policy):
+    config = EnvConfig(terrain="paper_x4", preprocess=policy.preprocessing)
+    model = scene.build_model(X4, config.sim)
+    offsets = [0.0, 0.02]
+    timed = og.evaluate_candidate(policy, model, config, oracle_setting(policy), offsets)
+    never = og.evaluate_candidate(policy, model, config, oracle_setting(policy, near=1.0, far=1.0), offsets)
+    assert timed["crossed"] == 2 and timed["mean_x_at_end_m"] > X4.finish_x and timed["climb_steps_per_episode"] >= 1
+    assert never["crossed"] == 0 and never["mean_x_at_end_m"] < 0.3 and never["climb_steps_per_episode"] == 0
+
+
+def test_cli_search_and_refinement(tmp_path):
+    out, refined = tmp_path / "search.json", tmp_path / "refined.json"
+    assert og.main(["--samples", "2", "--offsets=0.0", "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert len(report["results"]) == 2 and all(r["episodes"] == 1 for r in report["results"])
+    lo = np.array([gait.POLICY_PARAM_BOUNDS[n][0] for n in NAMES])
+    hi = np.array([gait.POLICY_PARAM_BOUNDS[n][1] for n in NAMES])
+    climb = np.array([report["results"][0]["climb"][n] for n in NAMES])
+    assert (climb >= lo).all() and (climb <= hi).all()
+    assert og.main(["--around", str(out), "--sigma", "0", "--samples", "1", "--offsets=0.0", "--out", str(refined)]) == 0
+    again = json.loads(refined.read_text())["results"][0]
+    assert again["climb"] == report["results"][0]["climb"] and again["crossed"] == report["results"][0]["crossed"]
