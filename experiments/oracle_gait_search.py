@@ -12,12 +12,18 @@ On paper_x4 (2026-12-15, this repo's CPU; results/oracle_gait_search/paper_x4.js
 then two rounds of perturbations, gave a schedule that crosses from 31 of 41 start offsets in -5..5 cm
 (76%; 18 of 21 on a coarser grid) with about 2 climb steps per episode (foot_height 0.087 m, x_move
 0.06 m, hip_pitch_offset 10.7 deg, swing 0.05 m, from 5.8-15 cm before each up-step edge), while the same
-cruise gait without climbing crosses from none. So the six parameters can carry the robot over paper_x4
-about 80% of the time, but only with the climbs timed to the edges, which the paper's state (one step's
-accelerometer window and the last action) does not show before the foot meets the edge.
+cruise gait without climbing crosses from none. Timing by the gait-step index alone does as well or better
+(`--trigger step`): climbing on the first three gait steps (0-2; the search also put steps 26-27 in, which
+no episode reaches) and cruising after them (x_move 0.037 m) crosses from 37 of 41 (90%), two climb
+steps from none. So the six parameters can carry the robot over paper_x4 well over 80% of the time, but
+only with the climbs timed, and the paper's state (one step's accelerometer window and the last action)
+holds neither the position nor the step count: a memoryless policy on it must tell "third step" from the
+accelerometer or encode a counter in its own previous action.
 
     python -m experiments.oracle_gait_search --terrain paper_x4 --samples 1000 --out /tmp/oracle.json
     python -m experiments.oracle_gait_search --around /tmp/oracle.json --samples 300 --out /tmp/oracle_refined.json
+    python -m experiments.oracle_gait_search --trigger step --around results/oracle_gait_search/paper_x4.json \
+        --sigma 0 --samples 1 --offsets=-0.05,-0.025,0,0.025,0.05      # re-check the step schedule
 """
 
 from __future__ import annotations
@@ -38,11 +44,14 @@ POLICY_DIR = Path(__file__).resolve().parent.parent / "assets" / "policies" / "p
 
 class OracleSchedule:
     """A stand-in for `deploy.Policy` in `evaluate.run_episode`: chooses each gait step's six parameters from
-    the true trunk x (read from the episode's MjData, which it gets through the frame callback)."""
+    the true trunk x (read from the episode's MjData, which it gets through the frame callback) or, with
+    `climb_at`, from the gait step's index alone (climb at those indices, 0 = the first step)."""
 
     def __init__(self, policy: deploy.Policy, terrain: scene.TerrainConfig, cruise: np.ndarray,
-                 climb: np.ndarray, near: float, far: float):
+                 climb: np.ndarray, near: float, far: float, climb_at: tuple[int, ...] | None = None):
         self.policy, self.cruise, self.climb, self.near, self.far = policy, cruise, climb, near, far
+        self.climb_at = None if climb_at is None else frozenset(climb_at)
+        self.step = 0
         self.base_gait, self.period_time = policy.base_gait, policy.period_time
         heights = (0.0,) + terrain.heights + (0.0,)
         self.up_edges = [x for x, h0, h1 in zip(terrain.platform_edges, heights[:-1], heights[1:]) if h1 > h0]
@@ -53,9 +62,13 @@ class OracleSchedule:
         self.data = data
 
     def act(self, window, current_gait=None, swing_flag=1.0) -> deploy.GaitCommand:
-        x = float(self.data.qpos[0])
-        ahead = [e - x for e in self.up_edges if e - x > -0.05]
-        climbing = bool(ahead) and self.near <= ahead[0] <= self.far
+        if self.climb_at is not None:
+            climbing = self.step in self.climb_at
+        else:
+            x = float(self.data.qpos[0])
+            ahead = [e - x for e in self.up_edges if e - x > -0.05]
+            climbing = bool(ahead) and self.near <= ahead[0] <= self.far
+        self.step += 1
         self.climb_steps += climbing
         values = self.climb if climbing else self.cruise
         return self.policy.command(self.policy.values_to_action(values))
@@ -96,12 +109,19 @@ def perturb_candidate(rng: np.random.Generator, best: dict, sigma: float) -> dic
     return {"cruise": cruise, "climb": jitter(best["climb"]), "near": near, "far": far}
 
 
+def sample_climb_steps(rng: np.random.Generator) -> tuple[int, ...]:
+    """Two runs of 1-3 climb steps: one starting at gait step 0-11, one 8-35 steps after it."""
+    k1 = int(rng.integers(0, 12))
+    k2 = int(rng.integers(k1 + 8, 36))
+    return tuple(range(k1, k1 + int(rng.integers(1, 4)))) + tuple(range(k2, k2 + int(rng.integers(1, 4))))
+
+
 def evaluate_candidate(policy, model, config: EnvConfig, candidate: dict, offsets) -> dict:
     terrain = scene.get_terrain(config.terrain)
     crossed, reached, climbs = 0, [], 0
     for x0 in offsets:
         oracle = OracleSchedule(policy, terrain, candidate["cruise"], candidate["climb"], candidate["near"],
-                                candidate["far"])
+                                candidate["far"], candidate.get("climb_at"))
         ep = evaluate.run_episode(oracle, model, config, float(x0), frame_callback=oracle.frame)
         crossed += bool(ep.success)
         reached.append(float(oracle.data.qpos[0]))
@@ -110,6 +130,7 @@ def evaluate_candidate(policy, model, config: EnvConfig, candidate: dict, offset
     return {"cruise": dict(zip(names, map(float, candidate["cruise"]))),
             "climb": dict(zip(names, map(float, candidate["climb"]))),
             "near_m": float(candidate["near"]), "far_m": float(candidate["far"]),
+            "climb_at": None if candidate.get("climb_at") is None else [int(k) for k in candidate["climb_at"]],
             "crossed": crossed, "episodes": len(offsets), "mean_x_at_end_m": float(np.mean(reached)),
             "climb_steps_per_episode": climbs / len(offsets)}
 
@@ -121,6 +142,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--offsets", default="-0.04,-0.02,0,0.02,0.04",
                    help="start x offsets (m), comma-separated (a leading minus needs --offsets=...)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--trigger", choices=("position", "step"), default="position",
+                   help="climb by the distance to the next up-step edge, or at sampled gait-step indices")
     p.add_argument("--around", help="a JSON file this script wrote: perturb its best result instead of sampling")
     p.add_argument("--sigma", type=float, default=0.1, help="with --around: perturbation, x each range")
     p.add_argument("--out", help="JSON file for the results (sorted, best first)")
@@ -137,12 +160,16 @@ def main(argv: list[str] | None = None) -> int:
     t0, results = time.time(), []
     for i in range(args.samples):
         candidate = perturb_candidate(rng, around, args.sigma) if around else sample_candidate(rng, default)
+        if args.trigger == "step":  # fresh climb steps, except that --sigma 0 keeps those of --around
+            prior = around.get("climb_at") if around else None
+            candidate["climb_at"] = tuple(prior) if prior is not None and args.sigma == 0 else sample_climb_steps(rng)
         results.append(evaluate_candidate(policy, model, config, candidate, offsets))
         best = max(results, key=lambda r: (r["crossed"], r["mean_x_at_end_m"]))
         print(f"[{i + 1}/{args.samples}] crossed {results[-1]['crossed']}/{len(offsets)}; best so far "
               f"{best['crossed']}/{len(offsets)} ({time.time() - t0:.0f} s)", flush=True)
     results.sort(key=lambda r: (-r["crossed"], -r["mean_x_at_end_m"]))
     report = {"terrain": args.terrain, "offsets": offsets, "seed": args.seed, "samples": args.samples,
+              "trigger": args.trigger,
               "around": around, "sigma": args.sigma if around else None,
               "seconds": time.time() - t0, "results": results}
     if args.out:

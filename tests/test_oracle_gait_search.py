@@ -62,3 +62,28 @@ def test_cli_search_and_refinement(tmp_path):
     assert og.main(["--around", str(out), "--sigma", "0", "--samples", "1", "--offsets=0.0", "--out", str(refined)]) == 0
     again = json.loads(refined.read_text())["results"][0]
     assert again["climb"] == report["results"][0]["climb"] and again["crossed"] == report["results"][0]["crossed"]
+
+
+def test_step_trigger_climbs_at_its_indices_only(policy):
+    s = oracle_setting(policy)
+    oracle = og.OracleSchedule(policy, X4, s["cruise"], s["climb"], s["near"], s["far"], climb_at=(0, 1, 5))
+    for step in range(8):
+        oracle.frame(None, SimpleNamespace(qpos=np.array([0.19])), 0)  # inside the position window: ignored
+        values = oracle.act(np.zeros((128, 3))).values
+        np.testing.assert_allclose(values, s["climb"] if step in (0, 1, 5) else s["cruise"], atol=1e-6)
+    assert oracle.climb_steps == 3
+
+
+def test_committed_step_schedule_crosses_x4(policy):
+    """results/oracle_gait_search/paper_x4.json's step schedule (37 of 41 offsets) from two of them."""
+    best = json.loads((og.POLICY_DIR.parent.parent.parent / "results" / "oracle_gait_search" / "paper_x4.json")
+                      .read_text())["results"][0]
+    config = EnvConfig(terrain="paper_x4", preprocess=policy.preprocessing)
+    model = scene.build_model(X4, config.sim)
+    cand = {"cruise": np.array([best["cruise"][n] for n in NAMES]), "climb": np.array([best["climb"][n] for n in NAMES]),
+            "near": best["near_m"], "far": best["far_m"], "climb_at": tuple(best["climb_at"])}
+    assert best["climb_at"][:3] == [0, 1, 2]
+    result = og.evaluate_candidate(policy, model, config, cand, [0.0, 0.025])
+    assert result["crossed"] == 2 and result["climb_steps_per_episode"] == 3  # done before the later climbs
+    two = og.evaluate_candidate(policy, model, config, dict(cand, climb_at=(0, 1)), [0.0, 0.025])
+    assert two["crossed"] == 0
