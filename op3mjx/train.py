@@ -6,7 +6,7 @@ CLI::
         --timesteps 20000000 --seed 0 --out runs/ppo_wavelet_paper_s0 \\
         [--set learning_rate=1e-3 --set env.step_length=0.02 --set net.policy_hidden_layer_sizes=64,64] \\
         [--episode-steps 50] [--eval-episodes 64] [--checkpoint-every 10] [--num-evals 20] [--resume] \\
-        [--randomize [--set env.randomization.kp_scale=0.8,1.2]] [--set env.scenario=vibrating] \
+        [--randomize [--set env.randomization.kp_scale=0.8,1.2]] [--set env.scenario=vibrating] \\
         [--time-budget 300]
 
     python -m op3mjx.train --algo trpo --list-keys      # every --set key with its type and default
@@ -1245,7 +1245,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     ev = summary["eval"]
     print(f"done: {args.out}: {summary['env_steps']} env steps in {summary['training_time_s']:.1f} s; eval "
-          f"success {ev['success_rate']:.2f}, return {ev['mean_return']:.2f}, distance {ev['mean_distance_m']:.3f} m")
+          f"success {ev['success_rate']:.2f}, return {ev['mean_return']:.2f}, distance {ev['mean_distance_m']:.3f} m"
+          + (f" (stopped by --time-budget {summary['time_budget_s']:g} s; --resume continues it)"
+             if summary.get("stopped_by_time_budget") else ""))
     return 0
 
 
