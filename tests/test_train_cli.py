@@ -411,3 +411,22 @@ def test_sigkill_then_resume_continues_the_run(tiny_run, tmp_path):
     for x, y in zip(jax.tree_util.tree_leaves(a.params), jax.tree_util.tree_leaves(b.params)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert summary["eval"] == run_io.read_json(tiny_run / "summary.json")["eval"]
+
+
+def test_time_budget_stops_saves_and_resumes_to_the_straight_run(tiny_run, tmp_path):
+    out = tmp_path / "budget"
+    args = TINY + ["--out", out, "--no-progress"]
+    proc = _cli(args + ["--time-budget", "0.001"])
+    assert proc.returncode == 0, proc.stdout[-5000:]
+    assert "stopped by --time-budget" in proc.stdout
+    summary = run_io.read_json(out / "summary.json")
+    assert summary["stopped_by_time_budget"] is True and summary["time_budget_s"] == 0.001
+    assert summary["env_steps"] == PER_UPDATE  # the first stop: ceil(8 updates / BUDGET_CHUNKS) = 1 update
+    assert train._checkpoint_steps(out / "checkpoints") == [1] and (out / "params.msgpack").is_file()
+    proc = _cli(args + ["--resume"])
+    assert proc.returncode == 0, proc.stdout[-5000:]
+    summary = run_io.read_json(out / "summary.json")
+    assert summary["env_steps"] == TIMESTEPS and summary["stopped_by_time_budget"] is False
+    a, b = train.load_run(tiny_run), train.load_run(out)
+    for x, y in zip(jax.tree_util.tree_leaves(a.params), jax.tree_util.tree_leaves(b.params)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
