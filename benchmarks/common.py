@@ -119,12 +119,14 @@ def card_slug(info: dict[str, Any]) -> str:
 
 def write_results(name: str, info: dict[str, Any], rows: list[dict[str, Any]], columns: list[str],
                   out_dir: Path = RESULTS_DIR, extra: dict[str, Any] | None = None,
-                  notes: list[str] | None = None) -> Path:
+                  notes: list[str] | None = None, complete: bool = True) -> Path:
     """Writes `<date>_<card>_<name>.json` and `.md` (a table of `columns`, then `notes`, one a line);
-    returns the JSON path."""
+    returns the JSON path. `complete=False`: the rows so far of a run still going (scripts write after
+    every row, so a run cut short keeps what it measured), marked in both files."""
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = f"{info['date'][:10]}_{card_slug(info)}_{name}"
-    payload = {"benchmark": name, "info": info, "rows": rows, **(extra or {})}
+    notes = list(notes or []) + ([] if complete else ["PARTIAL: the run stopped early"])
+    payload = {"benchmark": name, "info": info, "rows": rows, **(extra or {}), "complete": complete}
     json_path = out_dir / f"{stem}.json"
     tmp = json_path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(payload, indent=2))

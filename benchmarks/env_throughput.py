@@ -153,13 +153,11 @@ def main(argv: list[str] | None = None) -> None:
               "actions": args.actions, "native_batch": args.native_batch}
 
     def save(complete: bool) -> tuple[Path, list[str]]:
-        """Writes the rows so far (after every row: a run cut short keeps what it measured)."""
         ratios = compute_ratios(rows)
         targets = check_targets(rows, ratios, args.terrain)
-        notes = common.summary_notes(ratios, targets) + ([] if complete else ["PARTIAL: the run stopped early"])
+        notes = common.summary_notes(ratios, targets)
         path = common.write_results("env_throughput", info, rows, COLUMNS, out_dir=Path(args.out), notes=notes,
-                                    extra={"config": config, "ratios": ratios, "targets": targets,
-                                           "complete": complete})
+                                    extra={"config": config, "ratios": ratios, "targets": targets}, complete=complete)
         return path, notes
 
     def record(measure: str, model: str, n: int, row: dict[str, Any]) -> None:

@@ -137,12 +137,10 @@ def main(argv: list[str] | None = None) -> None:
     rows = []
 
     def save(complete: bool) -> tuple[Path, list[str]]:
-        """Writes the rows so far (after every algorithm: a run cut short keeps what it measured)."""
         ratios, targets = check_targets(rows)
-        notes = common.summary_notes(ratios, targets) + ([] if complete else ["PARTIAL: the run stopped early"])
+        notes = common.summary_notes(ratios, targets)
         path = common.write_results("train_throughput", info, rows, COLUMNS, out_dir=Path(args.out), notes=notes,
-                                    extra={"config": config, "ratios": ratios, "targets": targets,
-                                           "complete": complete})
+                                    extra={"config": config, "ratios": ratios, "targets": targets}, complete=complete)
         return path, notes
 
     for algo in algos:

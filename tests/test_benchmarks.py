@@ -156,3 +156,14 @@ def test_train_ratios_and_targets():
     assert ratios == {"a2c/ppo": pytest.approx(0.6)}
     assert [(t["target"], t["met"]) for t in targets] == [("ppo physics steps/s (H200)", True),
                                                           ("a2c/ppo physics steps/s", False)]
+
+
+def test_partial_results_are_marked(tmp_path):
+    info = {"date": "2026-12-15T00:00:00", "device": "cpu", "jax": "x", "mujoco": "y"}
+    rows = [{"measure": "env_raw", "num_envs": 2}]
+    path = common.write_results("demo", info, rows, ["measure", "num_envs"], out_dir=tmp_path, notes=["n"],
+                                complete=False)
+    assert json.loads(path.read_text())["complete"] is False
+    assert path.with_suffix(".md").read_text().splitlines()[-2:] == ["- n", "- PARTIAL: the run stopped early"]
+    common.write_results("demo", info, rows, ["measure", "num_envs"], out_dir=tmp_path)
+    assert json.loads(path.read_text())["complete"] is True and "PARTIAL" not in path.with_suffix(".md").read_text()

@@ -2,6 +2,7 @@
 paper_x4 the climbs are what carry the robot over (the same cruise gait without them falls at the first edge)."""
 
 import json
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -13,6 +14,7 @@ from op3mjx.env import EnvConfig
 
 NAMES = gait.POLICY_PARAM_NAMES
 X4 = scene.get_terrain("paper_x4")
+RESULTS = Path(__file__).resolve().parent.parent / "results" / "oracle_gait_search" / "paper_x4.json"
 
 
 @pytest.fixture(scope="module")
@@ -76,8 +78,7 @@ def test_step_trigger_climbs_at_its_indices_only(policy):
 
 def test_committed_step_schedule_crosses_x4(policy):
     """results/oracle_gait_search/paper_x4.json's step schedule (37 of 41 offsets) from two of them."""
-    best = json.loads((og.POLICY_DIR.parent.parent.parent / "results" / "oracle_gait_search" / "paper_x4.json")
-                      .read_text())["results"][0]
+    best = json.loads(RESULTS.read_text())["results"][0]
     config = EnvConfig(terrain="paper_x4", preprocess=policy.preprocessing)
     model = scene.build_model(X4, config.sim)
     cand = {"cruise": np.array([best["cruise"][n] for n in NAMES]), "climb": np.array([best["climb"][n] for n in NAMES]),
