@@ -60,16 +60,19 @@ def part_steps(env: env_lib.OP3Env) -> dict:
         data = data.replace(time=data.time + 1e-12 * window.sum(axis=(1, 2)))
         return states.replace(pipeline_state=data), keys
 
+    last_action = slice(env.preprocessor.output_size, env.preprocessor.output_size + env.action_size)
+
     def gait_targets(carry):
         states, keys = carry
-        params = jax.vmap(env.action_to_params)(states.obs[:, -7:-1])  # the obs holds the last action
+        params = jax.vmap(env.action_to_params)(states.obs[:, last_action])  # the obs holds the last action
         targets = jax.vmap(lambda p: gait.joint_targets(p, times))(params)
         data = states.pipeline_state.replace(ctrl=targets.mean(axis=1))  # every row used: nothing dropped
         return states.replace(pipeline_state=data), keys
 
     def preprocess_obs(carry):
         states, keys = carry
-        obs = jax.vmap(env._observe)(states.info["acc_window"], states.obs[:, -7:-1], states.info["phase"])
+        obs = jax.vmap(env._observe)(states.info["acc_window"], states.obs[:, last_action], states.info["phase"],
+                                     states.info["gait_step"])
         window = states.info["acc_window"] + 1e-3 * obs[:, :1, None]
         return states.replace(obs=obs, info={**states.info, "acc_window": window}), keys
 

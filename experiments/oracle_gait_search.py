@@ -51,6 +51,7 @@ class OracleSchedule:
                  climb: np.ndarray, near: float, far: float, climb_at: tuple[int, ...] | None = None):
         self.policy, self.cruise, self.climb, self.near, self.far = policy, cruise, climb, near, far
         self.climb_at = None if climb_at is None else frozenset(climb_at)
+        self.observes_gait_step = False  # run_episode's question to a Policy: it counts steps itself
         self.step = 0
         self.base_gait, self.period_time = policy.base_gait, policy.period_time
         heights = (0.0,) + terrain.heights + (0.0,)
@@ -61,7 +62,7 @@ class OracleSchedule:
     def frame(self, model, data, step) -> None:
         self.data = data
 
-    def act(self, window, current_gait=None, swing_flag=1.0) -> deploy.GaitCommand:
+    def act(self, window, current_gait=None, swing_flag=1.0, gait_step=None) -> deploy.GaitCommand:
         if self.climb_at is not None:
             climbing = self.step in self.climb_at
         else:

@@ -2,7 +2,7 @@
 
     from op3mjx.deploy import Policy
     policy = Policy.load("POLICY_DIR")          # written by `python -m op3mjx.export`
-    cmd = policy.act(window, current_gait, swing_flag)
+    cmd = policy.act(window, current_gait, swing_flag)   # + gait_step=k if policy.observes_gait_step
     publish(WalkingParam(**cmd.walking_param))  # /robotis/walking/set_params, at the swing apex
 
 Once per gait step (half a gait period, 0.3 s), at the swing apex where the step starts (P1 = T/4 or
@@ -16,7 +16,10 @@ P3 = 3T/4; see `policy.timing`), call `act` with
                 is then used exactly), or None for the default gait (as at the start, after the
                 march in place);
   swing_flag    +1 (or True) if the step about to start begins at P1 (left-foot swing apex, phase
-                < T/2), -1 (or False) if at P3.
+                < T/2), -1 (or False) if at P3;
+  gait_step     (keyword; only for a policy trained with `observe_gait_step`, see
+                `policy.observes_gait_step`) the index k of the step about to start: 0 at the first
+                `act` after the march in place, +1 per call.
 
 It returns a `GaitCommand`: the deterministic action, the next six gait parameters in our units
 (`values`, `params`), all 18 generator parameters (`gait`, SI), and the ROBOTIS op3_walking_module
@@ -43,7 +46,8 @@ policy.json, schema version 1 (all lengths m, angles rad, times s, accelerations
                       `count` informational) or "identity"
     observation       size; clip (every entry clipped to [-clip, clip] after non-finite -> 0);
                       segments [{name, offset, size}]: features (the preprocessing output),
-                      previous_action (clipped to [-1, 1]), swing_flag (+1 / -1)
+                      previous_action (clipped to [-1, 1]), swing_flag (+1 / -1), optionally
+                      gait_step (2 k / episode_steps - 1; the segment states episode_steps)
     preprocessing     name (raw|wavelet|fuzzy_a|fuzzy_b), params {field: value} of its dataclass in
                       op3mjx.preprocess, output_size
     window            length 128, axes [x, y, z], units "m/s^2", sensor, sample_period_s
@@ -291,15 +295,22 @@ class Policy:
             raise _fail(where, "window.length does not match preprocessing.params.window_length")
         self.obs_size = s.get("observation.size", int)
         self.obs_clip = float(s.get("observation.clip", float))
-        if self.obs_size != self.feature_size + self.action_size + 1:
-            raise _fail(where, f"observation.size {self.obs_size} != features {self.feature_size} + "
-                               f"previous action {self.action_size} + swing flag 1")
         segments = s.get("observation.segments", list)
+        self.observes_gait_step = len(segments) == 4
         expected = [("features", 0, self.feature_size), ("previous_action", self.feature_size, self.action_size),
                     ("swing_flag", self.feature_size + self.action_size, 1)]
+        if self.observes_gait_step:
+            expected.append(("gait_step", self.feature_size + self.action_size + 1, 1))
+            self.episode_steps = segments[3].get("episode_steps") if isinstance(segments[3], dict) else None
+            if not (_is_kind(self.episode_steps, int) and self.episode_steps > 0):
+                raise _fail(where, "observation.segments[3] (gait_step) needs a positive integer 'episode_steps'")
         got = [(g.get("name"), g.get("offset"), g.get("size")) if isinstance(g, dict) else g for g in segments]
         if got != [tuple(e) for e in expected]:
             raise _fail(where, f"observation.segments {got} must be {expected}")
+        if self.obs_size != expected[-1][1] + 1:
+            raise _fail(where, f"observation.size {self.obs_size} != the segments' total {expected[-1][1] + 1} "
+                               f"(features {self.feature_size} + previous action {self.action_size} + swing flag 1"
+                               + (" + gait step 1)" if self.observes_gait_step else ")"))
 
         # Network.
         if s.get("network.type", str) != "mlp":
@@ -432,8 +443,20 @@ class Policy:
             return float(swing_flag)
         raise ValueError(f"swing_flag must be +1/-1 or True/False, got {swing_flag!r}")
 
-    def observation(self, window, previous_action=None, swing_flag=1.0) -> np.ndarray:
-        """The env's observation: preprocess(window) ++ clip(previous_action) ++ swing flag, clipped."""
+    def _gait_step_entry(self, gait_step) -> list[float]:
+        """[] for a policy without the gait_step segment, else [2 k / episode_steps - 1]."""
+        if not self.observes_gait_step:
+            if gait_step is not None:
+                raise ValueError("this policy does not observe the gait step; drop gait_step")
+            return []
+        if not (_is_kind(gait_step, int) and gait_step >= 0):
+            raise ValueError(f"this policy observes the gait step: pass gait_step=k (an int >= 0, 0 at the first "
+                             f"act), got {gait_step!r}")
+        return [2.0 * gait_step / self.episode_steps - 1.0]
+
+    def observation(self, window, previous_action=None, swing_flag=1.0, gait_step=None) -> np.ndarray:
+        """The env's observation: preprocess(window) ++ clip(previous_action) ++ swing flag [++ gait step
+        entry], clipped."""
         window = np.asarray(window, np.float32)
         if window.shape != (self.window_length, preprocess.NUM_AXES):
             raise ValueError(f"window must have shape ({self.window_length}, {preprocess.NUM_AXES}) "
@@ -443,7 +466,8 @@ class Policy:
             raise ValueError(f"previous_action must have shape ({self.action_size},), got {prev.shape}")
         prev = np.clip(np.nan_to_num(prev), -1.0, 1.0).astype(np.float32)
         features = np.asarray(self.preprocessor(window), np.float32)
-        obs = np.concatenate([features, prev, np.array([self._swing_flag(swing_flag)], np.float32)])
+        obs = np.concatenate([features, prev, np.array([self._swing_flag(swing_flag)]
+                                                      + self._gait_step_entry(gait_step), np.float32)])
         obs = np.where(np.isfinite(obs), obs, 0.0)
         return np.clip(obs, -self.obs_clip, self.obs_clip).astype(np.float32)
 
@@ -474,14 +498,16 @@ class Policy:
                            walking_param=walking_param.from_gait(gait),
                            observation=np.zeros(0, np.float32) if observation is None else observation)
 
-    def act(self, window, current_gait=None, swing_flag=1.0, *, previous_action=None) -> GaitCommand:
+    def act(self, window, current_gait=None, swing_flag=1.0, *, previous_action=None,
+            gait_step=None) -> GaitCommand:
         """The next gait step's parameters from the last step's accelerometer window (see module docs).
 
-        `previous_action` (6,), if given, replaces `current_gait` (the action itself, not its values).
+        `previous_action` (6,), if given, replaces `current_gait` (the action itself, not its values);
+        `gait_step` is required exactly when `observes_gait_step`.
         """
         prev = np.asarray(previous_action, np.float64) if previous_action is not None \
             else self._previous_action(current_gait)
-        obs = self.observation(window, prev, swing_flag)
+        obs = self.observation(window, prev, swing_flag, gait_step)
         return self.command(self.action(obs), obs)
 
     def default_command(self) -> GaitCommand:

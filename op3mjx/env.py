@@ -17,6 +17,12 @@ gait that already works), a = +1 the upper and a = -1 the lower bound of `gait.P
 Absolute rather than incremental, so the gait parameters are a function of the current action alone
 (no hidden integrator state), while still being in the observation, as in the study.
 
+Observation: preprocess(window) ++ the action in force during the window ++ a swing flag (+1 if the next
+step starts at P1, -1 at P3), clipped to [-obs_clip, obs_clip]. This is the study's state and it carries
+no position or time: the same window can come from any point of the course. `observe_gait_step=True`
+appends the episode clock (`gait_step_feature`), which lets a policy time its climb steps on a fixed
+course (experiments/oracle_gait_search.py: timed climb steps cross paper_x4, a constant gait does not).
+
 Scenarios (`EnvConfig.scenario`, see `op3mjx.scenarios`): the vibrating platform's position and velocity
 are prescribed before every physics step; balls are parked at the start of a gait step when their flight
 is over and launched at a random physics step of it; a turn scenario fixes angle_move (the march in
@@ -82,6 +88,7 @@ class EnvConfig:
     fall_height: float = 0.15       # trunk origin above the ground under which it has fallen
     fall_tilt_deg: float = 45.0     # trunk tilt beyond which it has fallen
     obs_clip: float = 5.0           # observations are clipped to [-obs_clip, obs_clip]
+    observe_gait_step: bool = False  # append the episode clock (see `gait_step_feature`) to the observation
     reward: RewardConfig = RewardConfig()
     sim: scene.SimConfig = scene.SimConfig()
     scenario: str | scenarios.ScenarioConfig = scenarios.DEFAULT_SCENARIO  # a name in scenarios.SCENARIOS
@@ -92,7 +99,8 @@ class EnvConfig:
         scenarios.get_scenario(self.scenario)
         if self.preprocess not in preprocess.PREPROCESSINGS:
             raise ValueError(f"unknown preprocessing {self.preprocess!r}; valid: {', '.join(preprocess.PREPROCESSINGS)}")
-        if self.episode_steps < 1 or self.obs_clip <= 0 or not 0 < self.fall_height < self.walking_height:
+        if (self.episode_steps < 1 or self.obs_clip <= 0 or not 0 < self.fall_height < self.walking_height
+                or not isinstance(self.observe_gait_step, bool)):
             raise ValueError(f"invalid EnvConfig: {self}")
         lo, hi = gait.POLICY_PARAM_BOUNDS["x_move"]
         if not lo <= self.step_length <= hi:
@@ -149,7 +157,7 @@ class OP3Env(Env):
     # ----- sizes -----
     @property
     def observation_size(self) -> int:
-        return self.preprocessor.output_size + len(gait.POLICY_PARAM_NAMES) + 1
+        return observation_size(self.config)
 
     @property
     def action_size(self) -> int:
@@ -260,9 +268,13 @@ class OP3Env(Env):
         noise = self.config.randomization.imu_noise_std * jax.random.normal(key, window.shape)
         return window + info["imu_bias"] + noise
 
-    def _observe(self, window: jax.Array, action: jax.Array, phase: jax.Array) -> jax.Array:
+    def _observe(self, window: jax.Array, action: jax.Array, phase: jax.Array, gait_step: jax.Array) -> jax.Array:
+        """preprocess(window) ++ clip(action) ++ swing flag (+1 at P1, -1 at P3) [++ gait_step_feature]."""
         swing_flag = jnp.where(phase < 0.5 * self.default_gait.period_time, 1.0, -1.0)
-        obs = jnp.concatenate([self.preprocessor(window), jnp.clip(action, -1.0, 1.0), swing_flag[None]])
+        parts = [self.preprocessor(window), jnp.clip(action, -1.0, 1.0), swing_flag[None]]
+        if self.config.observe_gait_step:
+            parts.append(gait_step_feature(gait_step, self.config.episode_steps)[None])
+        obs = jnp.concatenate(parts)
         obs = jnp.where(jnp.isfinite(obs), obs, 0.0)
         return jnp.clip(obs, -self.config.obs_clip, self.config.obs_clip)
 
@@ -293,7 +305,8 @@ class OP3Env(Env):
         info = {"rng": rng, "phase": phase, "gait_step": jnp.zeros((), jnp.int32),
                 "gait": gait.policy_params(self.default_gait), "start_x": start_x, "last_x": data.qpos[0],
                 "acc_window": window, **extra}
-        obs = self._observe(self._sensed(window, info, k_noise) if self._imu else window, action, phase)
+        obs = self._observe(self._sensed(window, info, k_noise) if self._imu else window, action, phase,
+                            info["gait_step"])
         return State(data, obs, jnp.zeros(()), jnp.zeros(()), metrics, info)
 
     @property
@@ -364,9 +377,22 @@ class OP3Env(Env):
         clipped = jnp.clip(jnp.nan_to_num(action), -1.0, 1.0)
         info = {**info, "phase": phase, "gait_step": gait_step, "gait": gait.policy_params(params), "last_x": x,
                 "acc_window": window}
-        obs = self._observe(self._sensed(window, info, k_noise) if self._imu else window, clipped, phase)
+        obs = self._observe(self._sensed(window, info, k_noise) if self._imu else window, clipped, phase, gait_step)
         return state.replace(pipeline_state=data, obs=obs, reward=jnp.where(jnp.isfinite(reward), reward, 0.0),
                              done=done, metrics=metrics, info=info)
+
+
+def observation_size(config: EnvConfig) -> int:
+    """Length of the observation: features + previous action (6) + swing flag [+ gait step]."""
+    features = preprocess.make_preprocessor(config.preprocess, **dict(config.preprocess_params)).output_size
+    return features + len(gait.POLICY_PARAM_NAMES) + 1 + int(config.observe_gait_step)
+
+
+def gait_step_feature(gait_step, episode_steps: int):
+    """The episode clock as observed with `EnvConfig.observe_gait_step`: 2 k / episode_steps - 1 for the
+    k-th gait step about to start (k = 0 right after reset), so -1 at the start and < 1 before the time
+    limit. Works on jnp and NumPy inputs alike."""
+    return 2.0 * gait_step / episode_steps - 1.0
 
 
 def episode_acc_std(metrics: dict[str, jax.Array]) -> jax.Array:

@@ -212,7 +212,8 @@ def run_episode(policy: deploy.Policy, model: mujoco.MjModel, config: EnvConfig,
     ep = _Episode()
     for step in range(num_steps):
         swing = 1.0 if phase < 0.5 * period else -1.0
-        command = policy.act(window, current_gait=command, swing_flag=swing)
+        command = policy.act(window, current_gait=command, swing_flag=swing,
+                             gait_step=step if policy.observes_gait_step else None)
         if on_step is not None:
             on_step(step, command, data)
         times = np.mod(phase + np.arange(WINDOW, dtype=np.float32) * dt, period)

@@ -48,7 +48,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from op3mjx import deploy, gait, preprocess, scenarios, scene
-from op3mjx.env import WINDOW, EnvConfig, RewardConfig
+from op3mjx.env import WINDOW, EnvConfig, RewardConfig, observation_size
 from op3mjx.randomize import RandomizationConfig
 
 DEFAULT_HIDDEN_SIZES = (32, 32, 32, 32)  # brax make_ppo_networks' policy default
@@ -199,7 +199,7 @@ def build_spec(env_config: EnvConfig, layers, normalizer, activation: str, algo:
     names = list(gait.POLICY_PARAM_NAMES)
     action_size = len(names)
     feature_size = pre.output_size
-    obs_size = feature_size + action_size + 1
+    obs_size = observation_size(env_config)
 
     base = gait.GaitParams.default().replace(x_move=np.float32(env_config.step_length))
     # float32 fields written as their shortest round-tripping decimals (0.6, not 0.6000000238).
@@ -237,8 +237,8 @@ def build_spec(env_config: EnvConfig, layers, normalizer, activation: str, algo:
             "size": obs_size,
             "clip": float(env_config.obs_clip),
             "nonfinite_to": 0.0,
-            "order": "features ++ previous_action ++ swing_flag; non-finite entries -> 0; all clipped to "
-                     "[-clip, clip]",
+            "order": "features ++ previous_action ++ swing_flag [++ gait_step]; non-finite entries -> 0; all "
+                     "clipped to [-clip, clip]",
             "segments": [
                 {"name": "features", "offset": 0, "size": feature_size,
                  "source": f"preprocessing '{env_config.preprocess}' of the accelerometer window"},
@@ -246,7 +246,10 @@ def build_spec(env_config: EnvConfig, layers, normalizer, activation: str, algo:
                  "source": "the action in force during the window (0 = default gait after the start)"},
                 {"name": "swing_flag", "offset": feature_size + action_size, "size": 1,
                  "source": "+1 if the step about to start begins at P1 (phase < T/2), -1 if at P3"},
-            ],
+            ] + ([{"name": "gait_step", "offset": feature_size + action_size + 1, "size": 1,
+                   "episode_steps": env_config.episode_steps,
+                   "source": "2 k / episode_steps - 1 for the k-th gait step about to start (k = 0 at the "
+                             "first act after the march in place)"}] if env_config.observe_gait_step else []),
         },
         "preprocessing": {"name": env_config.preprocess, "params": pre_params, "output_size": feature_size},
         "window": {
@@ -369,9 +372,8 @@ def export_policy(params, env_config: EnvConfig, out_dir: str | Path, hidden_siz
     if not isinstance(params, (tuple, list)) or len(params) < 2:
         raise ValueError("params must be (normalizer_params, policy_params[, value_params])")
     layers = mlp_layers(params[1])
-    pre = preprocess.make_preprocessor(env_config.preprocess, **dict(env_config.preprocess_params))
     action_size = len(gait.POLICY_PARAM_NAMES)
-    obs_size = pre.output_size + action_size + 1
+    obs_size = observation_size(env_config)
     found_hidden = [int(k.shape[1]) for k, _ in layers[:-1]]
     if hidden_sizes is not None and list(hidden_sizes) != found_hidden:
         raise ValueError(f"hidden_sizes {list(hidden_sizes)} do not match the params' layers {found_hidden}")

@@ -116,7 +116,7 @@ def test_numpy_actions_equal_jax(exported, name):
     env, nets, params, path = exported[name]
     policy = deploy.Policy.load(path)
     jax_policy = jax.jit(ppo_networks.make_inference_fn(nets)(params, deterministic=True))
-    observe = jax.jit(env._observe)
+    observe = jax.jit(lambda w, a, p: env._observe(w, a, p, jnp.int32(0)))
     rng = np.random.default_rng(123)
     key = jax.random.PRNGKey(0)
     worst_obs, worst_action, spread = 0.0, 0.0, []
@@ -141,6 +141,41 @@ def test_numpy_actions_equal_jax(exported, name):
     assert worst_obs < 1e-5, worst_obs
     assert worst_action < 1e-5, worst_action
     assert np.ptp(np.stack(spread), axis=0).max() > 0.2  # the test is not trivially comparing constants
+
+
+def test_gait_step_segment_round_trip(exported, tmp_path):
+    """A policy trained with observe_gait_step: the spec states the segment, the runtime builds the
+    env's observation from the step index, demands it, and the native closed loop passes it."""
+    env = OP3Env(EnvConfig(terrain="flat", preprocess="fuzzy_a", episode_steps=40, observe_gait_step=True))
+    _, params = make_params(env.observation_size, seed=3)
+    path = export.export_policy(params, env.config, tmp_path / "clock", algo="ppo", onnx=False)
+    policy = deploy.Policy.load(path)
+    assert policy.observes_gait_step and policy.episode_steps == 40 and policy.obs_size == env.observation_size
+    assert policy.spec["observation"]["segments"][3]["name"] == "gait_step"
+    observe = jax.jit(env._observe)
+    window = np.random.default_rng(5).normal(0.0, 2.0, (128, 3)) + [0.0, 0.0, 9.81]
+    prev = np.linspace(-0.8, 0.8, 6)
+    for k in (0, 7, 39):
+        obs = policy.observation(window, prev, -1, gait_step=k)
+        assert obs[-1] == pytest.approx(2 * k / 40 - 1)
+        expected = observe(jnp.asarray(window, jnp.float32), jnp.asarray(prev, jnp.float32), jnp.float32(0.45),
+                           jnp.int32(k))
+        np.testing.assert_allclose(obs, np.asarray(expected), atol=1e-5)
+    assert np.abs(policy.act(window, gait_step=0).action - policy.act(window, gait_step=30).action).max() > 1e-3
+    with pytest.raises(ValueError, match="pass gait_step"):
+        policy.act(window)
+    with pytest.raises(ValueError, match="pass gait_step"):
+        policy.act(window, gait_step=-1)
+    result = evaluate.evaluate_mujoco(policy, "flat", episodes=1, seed=0, num_steps=2)
+    assert result.length[0] == 2 and not result.nonfinite.any()
+    # A policy without the segment refuses a step index; a segment without episode_steps is refused on load.
+    with pytest.raises(ValueError, match="does not observe the gait step"):
+        deploy.Policy.load(exported["fuzzy_a"][3]).act(window, gait_step=3)
+    spec = json.loads((path / "policy.json").read_text())
+    del spec["observation"]["segments"][3]["episode_steps"]
+    (path / "policy.json").write_text(json.dumps(spec))
+    with pytest.raises(deploy.PolicyFormatError, match="episode_steps"):
+        deploy.Policy.load(path)
 
 
 def test_command_and_walking_param(exported):

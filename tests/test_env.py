@@ -133,6 +133,27 @@ def test_brax_training_wrappers_auto_reset(flat_env):
     assert (np.asarray(state.info["gait_step"]) == 1).all()
 
 
+def test_gait_step_observation_is_the_episode_clock(flat_env, batched):
+    """observe_gait_step appends 2 k / episode_steps - 1 for the k-th step about to start; the rest of the
+    observation is the study's, unchanged."""
+    clocked = make_env("flat", "raw", episode_steps=4, observe_gait_step=True)
+    assert clocked.observation_size == flat_env.observation_size + 1
+    reset, step = jax.jit(jax.vmap(clocked.reset)), jax.jit(jax.vmap(clocked.step))
+    plain_reset, plain_step = batched
+    keys = jax.random.split(jax.random.PRNGKey(11), 2)
+    state, plain = reset(keys), plain_reset(keys)
+    action = jnp.full((2, 6), 0.3)
+    clock = [np.asarray(state.obs[:, -1])]
+    for _ in range(4):
+        np.testing.assert_allclose(np.asarray(state.obs[:, :-1]), np.asarray(plain.obs), atol=1e-6)
+        state, plain = step(state, action), plain_step(plain, action)
+        clock.append(np.asarray(state.obs[:, -1]))
+    np.testing.assert_allclose(np.stack(clock), np.repeat([[-1.0], [-0.5], [0.0], [0.5], [1.0]], 2, axis=1))
+    assert (np.asarray(state.done) == 1).all() and (np.asarray(state.metrics["timeout"]) == 1).all()
+    with pytest.raises(ValueError, match="invalid EnvConfig"):
+        EnvConfig(observe_gait_step="yes")
+
+
 def test_default_gait_on_flat_walks_the_whole_episode(flat_env):
     result = rollout.evaluate(flat_env, rollout.zero_policy, num_episodes=2, record_episodes=1)
     assert not result.fell.any() and not result.success.any()

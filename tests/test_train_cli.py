@@ -239,13 +239,15 @@ def test_api_validation_and_typed_overrides(tmp_path, nothing_built):
         out_dir=str(tmp_path / "x"),
         algo_overrides=(("max_kl", "0.02"), ("vf_max_grad_norm", "none"), ("normalize_advantage", "false")),
         env_overrides=(("step_length", 0.02), ("reward.forward", "30"), ("sim.iterations", 3),
-                       ("preprocess_params.num_subwindows", "4"), ("preprocess_params.centers", "0,1,2")),
+                       ("preprocess_params.num_subwindows", "4"), ("preprocess_params.centers", "0,1,2"),
+                       ("observe_gait_step", "true")),
         net_overrides=(("policy_hidden_layer_sizes", (64, 64)), ("activation", "relu")))
     plan = train.validate(cfg)
     a, e, n = plan.algo_config, plan.env_config, plan.network
     assert (a.max_kl, a.vf_max_grad_norm, a.normalize_advantage) == (0.02, None, False)
     assert (e.step_length, e.reward.forward, e.sim.iterations) == (0.02, 30.0, 3)
     assert dict(e.preprocess_params) == {"num_subwindows": 4, "centers": (0.0, 1.0, 2.0)}
+    assert e.observe_gait_step is True
     assert (n.policy_hidden_layer_sizes, n.activation) == ((64, 64), "relu")
     assert plan.steps_per_update == 8 * a.unroll_length and plan.planned_env_steps >= 1000
     # the same through the CLI's --set
