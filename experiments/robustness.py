@@ -7,7 +7,9 @@ terrains (logic in `op3mjx.robustness`).
 
 --episodes is the number of parallel episodes per case and subject (MJX batch size): 128-1024 on a GPU,
 a handful on a CPU. Writes DIR/report.md, report.json, scenarios.png, heldout.png (default DIR:
-results/robustness_<subject folder name>) and prints the time taken. Exit code 2: bad input (unknown
+results/robustness_<subject folder name>) and prints the time taken. The files are rewritten after every
+case (report.json `"complete": false` and a PARTIAL line in report.md until the last one), so a run that
+is cut off keeps what it evaluated. Exit code 2: bad input (unknown
 scenario, missing or corrupt policy folder).
 """
 
@@ -62,7 +64,8 @@ def main(argv: list[str] | None = None) -> int:
         out = Path(args.out or Path("results") / f"robustness_{Path(args.subject).resolve().name}")
         report = robustness.run(subject, names, episodes=args.episodes, seed=args.seed, steps=args.steps,
                                 heldout=args.heldout, scales=scales, backend=args.backend,
-                                log=lambda m: print(f"[robustness] {m}", file=sys.stderr, flush=True))
+                                log=lambda m: print(f"[robustness] {m}", file=sys.stderr, flush=True),
+                                on_row=lambda partial: robustness.write(partial, out, args.note))
     except (ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -145,8 +145,12 @@ def _mujoco_case(subject: Subject, config, episodes: int, seed: int, steps: int 
 
 def run(subject: Subject, scenario_names: Sequence[str], episodes: int = 128, seed: int = 0,
         steps: int | None = None, heldout: int = HELDOUT_PERMUTATIONS, scales: Sequence[float] = HELDOUT_SCALES,
-        backend: str = "mjx", log: Callable[[str], None] = print) -> dict:
-    """Evaluates `subject` and its default gait on each scenario and the held-out terrains; returns the report."""
+        backend: str = "mjx", log: Callable[[str], None] = print,
+        on_row: Callable[[dict], None] | None = None) -> dict:
+    """Evaluates `subject` and its default gait on each scenario and the held-out terrains; returns the report.
+
+    `on_row(report)`, if given, gets the report so far (``complete`` False) after every finished case, so a
+    caller can save it before a long run ends (or is cut off)."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
     if episodes < 1 or (steps is not None and steps < 1):
@@ -155,6 +159,22 @@ def run(subject: Subject, scenario_names: Sequence[str], episodes: int = 128, se
     base = subject.env_config
     training_terrain = scene.get_terrain(base.terrain)
     rows, t_start = [], time.time()
+    import jax
+    device = jax.devices()[0]
+
+    def report(complete: bool) -> dict:
+        return {"format": "op3mjx.robustness/1", "subject": subject.path, "subject_kind": subject.kind,
+                "training_terrain": training_terrain.name, "backend": backend, "episodes": episodes, "seed": seed,
+                "steps": steps or base.episode_steps,
+                "device": device.platform if device.device_kind == device.platform
+                else f"{device.platform}: {device.device_kind}",
+                "created_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "wall_s": round(time.time() - t_start, 1),
+                "complete": complete, "rows": list(rows)}
+
+    def finished_case():
+        if on_row is not None:
+            on_row(report(False))
+
     for sc in chosen:
         t0 = time.time()
         config = dataclasses.replace(base, scenario=sc.name, terrain=sc.terrain or base.terrain)
@@ -169,6 +189,7 @@ def run(subject: Subject, scenario_names: Sequence[str], episodes: int = 128, se
                      "policy": pol, "default": dft, "wall_s": round(time.time() - t0, 1)})
         log(f"{sc.name}: policy success {pol['success_rate']:.2f} no-fall {pol['no_fall_rate']:.2f}; default "
             f"success {dft['success_rate']:.2f} no-fall {dft['no_fall_rate']:.2f} ({time.time() - t0:.0f} s)")
+        finished_case()
     terrains = heldout_terrains(training_terrain, heldout, scales)
     if terrains:
         t0 = time.time()
@@ -186,14 +207,7 @@ def run(subject: Subject, scenario_names: Sequence[str], episodes: int = 128, se
                          "policy": pol, "default": dft})
             log(f"{t.name}: policy success {pol['success_rate']:.2f}; default success {dft['success_rate']:.2f}")
         log(f"held-out terrains: {time.time() - t0:.0f} s")
-    import jax
-    device = jax.devices()[0]
-    return {"format": "op3mjx.robustness/1", "subject": subject.path, "subject_kind": subject.kind,
-            "training_terrain": training_terrain.name, "backend": backend, "episodes": episodes, "seed": seed,
-            "steps": steps or base.episode_steps,
-            "device": device.platform if device.device_kind == device.platform else f"{device.platform}: {device.device_kind}",
-            "created_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "wall_s": round(time.time() - t_start, 1),
-            "rows": rows}
+    return report(True)
 
 
 # ----- writing -----
@@ -220,6 +234,9 @@ def markdown(report: dict, note: str = "") -> str:
     lines = [f"# Robustness report: `{report['subject']}`", ""]
     if note:
         lines += [note, ""]
+    if not report.get("complete", True):
+        lines += ["**PARTIAL**: the run stopped (or is still running) before every case was evaluated; the "
+                  "tables hold the cases finished so far.", ""]
     lines += [f"Device: {report['device']}; backend {report['backend']}; {report['episodes']} episodes per case "
               f"(seed {report['seed']}), up to {report['steps']} gait steps (0.3 s each); training terrain "
               f"`{report['training_terrain']}`; took {report['wall_s']:.0f} s.", "",

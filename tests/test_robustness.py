@@ -23,8 +23,16 @@ def test_heldout_terrains_permute_and_scale_the_training_heights():
     assert robustness.heldout_terrains("flat") == []
 
 
-def test_report_for_the_committed_policy(tmp_path, capsys):
+def test_report_for_the_committed_policy(tmp_path, capsys, monkeypatch):
     out = tmp_path / "report"
+    written, write = [], robustness.write
+
+    def recording_write(report, out_dir, note=""):
+        paths = write(report, out_dir, note)
+        written.append((report, (Path(out_dir) / "report.md").read_text()))
+        return paths
+
+    monkeypatch.setattr(robustness, "write", recording_write)
     code = cli.main([str(POLICY), "--scenarios", "turn_left", "--episodes", "2", "--steps", "2", "--heldout", "1",
                      "--scales", "0.5", "--out", str(out), "--jax-cache", ""])
     assert code == 0
@@ -39,6 +47,9 @@ def test_report_for_the_committed_policy(tmp_path, capsys):
     md = (out / "report.md").read_text()
     assert "| turn_left |" in md and "Held-out terrains" in md and report["device"] in md
     assert (out / "scenarios.png").stat().st_size > 1000 and (out / "heldout.png").stat().st_size > 1000
+    # Saved after the scenario (partial, marked so), then complete at the end.
+    assert [(len(r["rows"]), r["complete"]) for r, _ in written] == [(1, False), (2, True)]
+    assert "PARTIAL" in written[0][1] and "PARTIAL" not in md and report["complete"] is True
 
 
 def test_bad_input_exits_2(tmp_path, capsys):
