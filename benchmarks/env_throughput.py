@@ -55,6 +55,17 @@ def batched_reset(env: env_lib.OP3Env, devices: list[jax.Device]) -> Callable[[i
     return run
 
 
+def observed_by(env: env_lib.OP3Env, states: State) -> State:
+    """`states` (batched, from another preprocessing's env on the same scene) with `env`'s observation.
+
+    The preprocessing only changes the observation, so one reset serves every preprocessing: this saves a
+    reset compile (~20 s on an H200) per extra preprocessing."""
+    last_action = jnp.zeros((states.obs.shape[0], env.action_size))  # reset's: the default gait
+    obs = jax.jit(jax.vmap(env._observe), out_shardings=states.obs.sharding)(
+        states.info["acc_window"], last_action, states.info["phase"], states.info["gait_step"])
+    return states.replace(obs=obs)
+
+
 def measure_env(env: env_lib.OP3Env, states: State, env_steps: int, repeats: int,
                 random_actions: bool = True) -> dict[str, Any]:
     """Env steps/s and physics steps/s of `jax.vmap(env.step)` from the batched `states`, on their devices."""
@@ -142,8 +153,8 @@ def main(argv: list[str] | None = None) -> None:
     env_counts = sorted(set(args.num_envs or (GPU_ENV_COUNTS if info["platform"] == "gpu" else CPU_ENV_COUNTS)))
     physics_steps = args.env_steps * PHYSICS_STEPS_PER_ENV_STEP
     envs = {name: env_lib.make_env(args.terrain, name) for name in dict.fromkeys(args.preprocess)}
-    resets = {name: batched_reset(env, jax.devices()[:1]) for name, env in envs.items()}
     first = next(iter(envs))
+    reset = batched_reset(envs[first], jax.devices()[:1])
     reference = physics_throughput.load_models(["reference"]).get("reference") if args.reference else None
     ours = f"ours_{args.terrain}"
     rows = []
@@ -169,9 +180,10 @@ def main(argv: list[str] | None = None) -> None:
     for n in env_counts:
         for name, env in envs.items():
             record(f"env_{name}", ours, n, {"preprocess": name, **common.unless_out_of_memory(
-                lambda: measure_env(env, resets[name](n), args.env_steps, args.repeats, args.actions == "random"))})
+                lambda: measure_env(env, observed_by(env, reset(n)), args.env_steps, args.repeats,
+                                    args.actions == "random"))})
         record("mjx_ours", ours, n, common.unless_out_of_memory(
-            lambda: measure_mjx_same_model(envs[first], resets[first](n).pipeline_state, physics_steps, args.repeats)))
+            lambda: measure_mjx_same_model(envs[first], reset(n).pipeline_state, physics_steps, args.repeats)))
         if reference is not None:
             model, key = reference
             record("mjx_reference", "reference", n, common.unless_out_of_memory(

@@ -54,6 +54,20 @@ def test_env_throughput(tmp_path, compile_cache):
     assert result["complete"] is True and "PARTIAL" not in (tmp_path / f"{path_stem(result)}.md").read_text()
 
 
+def test_one_reset_serves_every_preprocessing():
+    """env_throughput resets once (first preprocessing) and re-observes for the others: the observation must
+    be what that preprocessing's own reset gives."""
+    import jax
+    import numpy as np
+    from op3mjx import env as env_lib
+    raw, fuzzy = env_lib.make_env("flat", "raw"), env_lib.make_env("flat", "fuzzy_b")
+    states = env_throughput.batched_reset(raw, jax.devices()[:1])(2)
+    own = jax.jit(jax.vmap(fuzzy.reset))(jax.random.split(jax.random.PRNGKey(0), 2))
+    mixed = env_throughput.observed_by(fuzzy, states)
+    assert mixed.obs.shape == own.obs.shape != states.obs.shape
+    np.testing.assert_allclose(np.asarray(mixed.obs), np.asarray(own.obs), atol=1e-5)
+
+
 def path_stem(result):
     return f"{result['info']['date'][:10]}_{common.card_slug(result['info'])}_{result['benchmark']}"
 
