@@ -297,6 +297,7 @@ class Policy:
         self.obs_clip = float(s.get("observation.clip", float))
         segments = s.get("observation.segments", list)
         self.observes_gait_step = len(segments) == 4
+        self.episode_steps = None  # the gait_step segment's scale (op3mjx.env.gait_step_feature)
         expected = [("features", 0, self.feature_size), ("previous_action", self.feature_size, self.action_size),
                     ("swing_flag", self.feature_size + self.action_size, 1)]
         if self.observes_gait_step:

@@ -391,7 +391,7 @@ def observation_size(config: EnvConfig) -> int:
 def gait_step_feature(gait_step, episode_steps: int):
     """The episode clock as observed with `EnvConfig.observe_gait_step`: 2 k / episode_steps - 1 for the
     k-th gait step about to start (k = 0 right after reset), so -1 at the start and < 1 before the time
-    limit. Works on jnp and NumPy inputs alike."""
+    limit. `op3mjx.deploy.Policy` (NumPy only) computes the same from the exported episode_steps."""
     return 2.0 * gait_step / episode_steps - 1.0
 
 
