@@ -32,8 +32,7 @@ def sample_settings(rng: np.random.Generator, samples: int, around: dict[str, fl
                     x_move_range: tuple[float, float]) -> np.ndarray:
     """(samples, 6) settings in `gait.POLICY_PARAM_NAMES` order, inside the policy bounds."""
     names = gait.POLICY_PARAM_NAMES
-    lo = np.array([gait.POLICY_PARAM_BOUNDS[k][0] for k in names])
-    hi = np.array([gait.POLICY_PARAM_BOUNDS[k][1] for k in names])
+    lo, hi = gait.policy_param_bounds()
     if around is None:
         values = lo + rng.random((samples, len(names))) * (hi - lo)
         values[:, names.index("x_move")] = rng.uniform(*x_move_range, samples)

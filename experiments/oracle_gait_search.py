@@ -18,7 +18,8 @@ no episode reaches) and cruising after them (x_move 0.037 m) crosses from 37 of 
 steps from none. So the six parameters can carry the robot over paper_x4 well over 80% of the time, but
 only with the climbs timed, and the paper's state (one step's accelerometer window and the last action)
 holds neither the position nor the step count: a memoryless policy on it must tell "third step" from the
-accelerometer or encode a counter in its own previous action.
+accelerometer or encode a counter in its own previous action (`EnvConfig.observe_gait_step` adds the step
+count to the observation, which makes the step schedule a function of it).
 
     python -m experiments.oracle_gait_search --terrain paper_x4 --samples 1000 --out /tmp/oracle.json
     python -m experiments.oracle_gait_search --around /tmp/oracle.json --samples 300 --out /tmp/oracle_refined.json
@@ -75,16 +76,10 @@ class OracleSchedule:
         return self.policy.command(self.policy.values_to_action(values))
 
 
-def bounds() -> tuple[np.ndarray, np.ndarray]:
-    names = gait.POLICY_PARAM_NAMES
-    return (np.array([gait.POLICY_PARAM_BOUNDS[n][0] for n in names]),
-            np.array([gait.POLICY_PARAM_BOUNDS[n][1] for n in names]))
-
-
 def sample_candidate(rng: np.random.Generator, default: np.ndarray) -> dict:
     """cruise: the default gait with x_move in [0.02, 0.05] m; climb: uniform in the bounds with foot_height
     >= 0.06 m; near/far: a window of 0-0.25 m ahead of the trunk."""
-    lo, hi = bounds()
+    lo, hi = gait.policy_param_bounds()
     names = gait.POLICY_PARAM_NAMES
     cruise = default.copy()
     cruise[names.index("x_move")] = rng.uniform(0.02, 0.05)
@@ -96,7 +91,7 @@ def sample_candidate(rng: np.random.Generator, default: np.ndarray) -> dict:
 
 def perturb_candidate(rng: np.random.Generator, best: dict, sigma: float) -> dict:
     """A Gaussian perturbation (sigma x each range) of a result row, clipped to the bounds."""
-    lo, hi = bounds()
+    lo, hi = gait.policy_param_bounds()
     names = gait.POLICY_PARAM_NAMES
 
     def jitter(values: dict) -> np.ndarray:

@@ -130,8 +130,7 @@ class OP3Env(Env):
             self.default_gait = self.default_gait.replace(angle_move=jnp.float32(np.deg2rad(self.scenario.turn_angle_deg)))
         if abs(float(self.default_gait.period_time) / 2 - WINDOW * self.dt) > 1e-6:
             raise ValueError("the physics timestep must make one gait step exactly 128 physics steps")
-        bounds = np.array([gait.POLICY_PARAM_BOUNDS[n] for n in gait.POLICY_PARAM_NAMES], np.float32)
-        self._lower, self._upper = bounds[:, 0], bounds[:, 1]
+        self._lower, self._upper = (b.astype(np.float32) for b in gait.policy_param_bounds())
         self._default = np.asarray(gait.policy_params(self.default_gait), np.float32)
         key = self.mj_model.key("stand")
         self._stand_qpos = jnp.asarray(key.qpos, jnp.float32)

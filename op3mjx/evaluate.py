@@ -91,8 +91,8 @@ def check_matches_env(policy: deploy.Policy, config: EnvConfig) -> None:
         ours = float(getattr(base, name))
         if abs(ours - value) > 1e-6 * max(1.0, abs(ours)):
             raise ValueError(f"policy.json gait.base.{name} = {value} differs from the env's default {ours}")
-    bounds = np.array([gait.POLICY_PARAM_BOUNDS[n] for n in names], np.float32)
-    if not (np.allclose(bounds[:, 0], policy.lower, atol=1e-7) and np.allclose(bounds[:, 1], policy.upper, atol=1e-7)):
+    lower, upper = (b.astype(np.float32) for b in gait.policy_param_bounds())
+    if not (np.allclose(lower, policy.lower, atol=1e-7) and np.allclose(upper, policy.upper, atol=1e-7)):
         raise ValueError("policy.json action bounds differ from gait.POLICY_PARAM_BOUNDS")
     if abs(config.sim.timestep - policy.dt) > 1e-12 or policy.steps_per_gait_step != WINDOW:
         raise ValueError("policy.json timing differs from the env's physics timestep / window")

@@ -155,6 +155,12 @@ crouch stretches the stance leg onto the reach clamp of `leg_ik`.
 POLICY_PARAM_BOUNDS = types.MappingProxyType({n: GAIT_PARAM_LIMITS[n] for n in POLICY_PARAM_NAMES})
 
 
+def policy_param_bounds() -> tuple[np.ndarray, np.ndarray]:
+    """(lower (6,), upper (6,)) of the policy parameters in POLICY_PARAM_NAMES order, SI, float64."""
+    bounds = np.array([POLICY_PARAM_BOUNDS[n] for n in POLICY_PARAM_NAMES])
+    return bounds[:, 0], bounds[:, 1]
+
+
 def validate_gait_params(params):
     """Raise ValueError if any field of `params` (concrete values, any batch shape) is out of range."""
     for name in GAIT_PARAM_NAMES:
