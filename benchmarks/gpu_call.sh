@@ -18,5 +18,6 @@ while [ $# -ge 2 ]; do
   timeout --signal=INT --kill-after=10 "$limit" bash -c "$cmd" 2>&1 | grep -v -e "import warp" -e "mujoco_warp" -e "JAXopt" -e "warnings.warn"
   echo "=== rc=${PIPESTATUS[0]} after $(( $(date +%s) - t0 )) s"
   # after every command, so a call cut off by its own limit still brings back what was done
-  tar -czf "$OUT/results.tar.gz.tmp" -C "$RES" --exclude=log.txt . && mv "$OUT/results.tar.gz.tmp" "$OUT/results.tar.gz"
+  # without training checkpoints (~80 MB a run: a tarball that big does not come back; export first)
+  tar -czf "$OUT/results.tar.gz.tmp" -C "$RES" --exclude=log.txt --exclude=checkpoints . && mv "$OUT/results.tar.gz.tmp" "$OUT/results.tar.gz"
 done 2>&1 | tee "$RES/log.txt" "$OUT/log.txt"

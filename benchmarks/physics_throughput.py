@@ -31,7 +31,7 @@ def load_models(names: list[str]) -> dict[str, tuple[mujoco.MjModel, str]]:
         if name == "reference":
             path = common.reference_scene()
             if path is None:
-                print("reference model not found (copy shared/reference/playground_op3_feetonly to .ref/); skipped")
+                print("reference model not found (cp -r ../shared/reference/playground_op3_feetonly .ref/playground_op3_feetonly); skipped")
                 continue
             models[name] = (mujoco.MjModel.from_xml_path(str(path)), "stand_bent_knees")
         elif name.startswith("ours_"):

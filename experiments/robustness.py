@@ -3,19 +3,22 @@ terrains (logic in `op3mjx.robustness`).
 
     python -m experiments.robustness POLICY_DIR|RUN_DIR [--scenarios vibrating,impacts ...] [--episodes N]
         [--steps K] [--seed S] [--heldout P] [--scales 0.5,1.5] [--backend mjx|mujoco] [--out DIR]
-        [--note TEXT] [--jax-cache DIR]
+        [--resume | --overwrite] [--note TEXT] [--jax-cache DIR]
 
 --episodes is the number of parallel episodes per case and subject (MJX batch size): 128-1024 on a GPU,
 a handful on a CPU. Writes DIR/report.md, report.json, scenarios.png, heldout.png (default DIR:
 results/robustness_<subject folder name>) and prints the time taken. The files are rewritten after every
 case (report.json `"complete": false` and a PARTIAL line in report.md until the last one), so a run that
-is cut off keeps what it evaluated. Exit code 2: bad input (unknown
-scenario, missing or corrupt policy folder).
+is cut off keeps what it evaluated, and `--resume` finishes it later (possibly on another machine: each
+row names its device) without evaluating the kept cases again; the settings must be the same. A folder
+that already holds a report is refused unless `--resume` or `--overwrite` says what to do with it.
+Exit code 2: bad input (unknown scenario, missing or corrupt policy folder or report, other settings).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -24,6 +27,24 @@ from pathlib import Path
 
 def _split(values: list[str] | None) -> list[str]:
     return [v for item in values or [] for v in item.split(",") if v]
+
+
+def _existing_report(out: Path, resume: bool, overwrite: bool) -> dict | None:
+    """The report already in `out` when resuming (None if there is none or it is to be replaced)."""
+    path = out / "report.json"
+    if not path.exists():
+        return None
+    if overwrite:
+        return None
+    if not resume:
+        raise ValueError(f"{out} already holds a report: --resume continues it, --overwrite replaces it")
+    try:
+        previous = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise ValueError(f"cannot resume from {path}: {err}") from err
+    if not isinstance(previous, dict) or not isinstance(previous.get("rows"), list):
+        raise ValueError(f"cannot resume from {path}: not a robustness report")
+    return previous
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -41,6 +62,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="height scales of the held-out terrains, comma separated")
     p.add_argument("--backend", choices=robustness.BACKENDS, default="mjx")
     p.add_argument("--out", default=None, help="output folder")
+    again = p.add_mutually_exclusive_group()
+    again.add_argument("--resume", action="store_true",
+                       help="keep the cases of the report already in --out and evaluate only the others")
+    again.add_argument("--overwrite", action="store_true", help="replace the report already in --out")
     p.add_argument("--note", default="", help="a line written at the top of report.md")
     p.add_argument("--jax-cache", default=os.path.join("~", ".cache", "op3mjx", "jax_cache"),
                    help="persistent XLA compilation cache ('' to disable)")
@@ -62,10 +87,12 @@ def main(argv: list[str] | None = None) -> int:
         scales = [float(s) for s in args.scales.split(",") if s]
         subject = robustness.load_subject(args.subject)
         out = Path(args.out or Path("results") / f"robustness_{Path(args.subject).resolve().name}")
+        previous = _existing_report(out, args.resume, args.overwrite)
         report = robustness.run(subject, names, episodes=args.episodes, seed=args.seed, steps=args.steps,
                                 heldout=args.heldout, scales=scales, backend=args.backend,
                                 log=lambda m: print(f"[robustness] {m}", file=sys.stderr, flush=True),
-                                on_row=lambda partial: robustness.write(partial, out, args.note))
+                                on_row=lambda partial: robustness.write(partial, out, args.note),
+                                previous=previous)
     except (ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -143,14 +143,32 @@ def _mujoco_case(subject: Subject, config, episodes: int, seed: int, steps: int 
                  for p in (subject.deploy_policy, default))
 
 
+RESUME_KEYS = ("format", "subject", "training_terrain", "backend", "episodes", "seed", "steps")
+
+
+def resumable_rows(previous: dict, report_head: dict) -> list[dict]:
+    """The rows of an earlier (partial) report that a run with `report_head`'s settings may reuse.
+
+    Raises ValueError when the earlier report was made with other settings (subject, backend, episodes,
+    seed, steps): its rows would not be comparable."""
+    differ = [f"{k}: {previous.get(k)!r} there, {report_head[k]!r} now" for k in RESUME_KEYS
+              if previous.get(k) != report_head[k]]
+    if differ:
+        raise ValueError("the existing report was made with other settings (" + "; ".join(differ) +
+                         "): use another --out or the same settings")
+    return [dict(r) for r in previous.get("rows", [])]
+
+
 def run(subject: Subject, scenario_names: Sequence[str], episodes: int = 128, seed: int = 0,
         steps: int | None = None, heldout: int = HELDOUT_PERMUTATIONS, scales: Sequence[float] = HELDOUT_SCALES,
         backend: str = "mjx", log: Callable[[str], None] = print,
-        on_row: Callable[[dict], None] | None = None) -> dict:
+        on_row: Callable[[dict], None] | None = None, previous: dict | None = None) -> dict:
     """Evaluates `subject` and its default gait on each scenario and the held-out terrains; returns the report.
 
     `on_row(report)`, if given, gets the report so far (``complete`` False) after every finished case, so a
-    caller can save it before a long run ends (or is cut off)."""
+    caller can save it before a long run ends (or is cut off). `previous`: an earlier report of the same
+    settings (`resumable_rows`); its cases are kept, not evaluated again, so a long report can be finished
+    over several (possibly different) machines; each row names the device it ran on."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
     if episodes < 1 or (steps is not None and steps < 1):
@@ -158,39 +176,52 @@ def run(subject: Subject, scenario_names: Sequence[str], episodes: int = 128, se
     chosen = [scenarios.get_scenario(n) for n in scenario_names]
     base = subject.env_config
     training_terrain = scene.get_terrain(base.terrain)
-    rows, t_start = [], time.time()
+    terrains = heldout_terrains(training_terrain, heldout, scales)
+    wanted = [sc.name for sc in chosen] + [t.name for t in terrains]
     import jax
     device = jax.devices()[0]
+    device_name = (device.platform if device.device_kind == device.platform
+                   else f"{device.platform}: {device.device_kind}")
+    head = {"format": "op3mjx.robustness/1", "subject": subject.path, "subject_kind": subject.kind,
+            "training_terrain": training_terrain.name, "backend": backend, "episodes": episodes, "seed": seed,
+            "steps": steps or base.episode_steps}
+    rows = [] if previous is None else [r for r in resumable_rows(previous, head) if r["case"] in wanted]
+    for r in rows:
+        r.setdefault("device", previous.get("device"))
+    earlier_wall_s = 0.0 if previous is None else float(previous.get("wall_s", 0.0))
+    t_start = time.time()
+    if rows:
+        log(f"kept {len(rows)} case(s) of the earlier report: {', '.join(r['case'] for r in rows)}")
 
     def report(complete: bool) -> dict:
-        return {"format": "op3mjx.robustness/1", "subject": subject.path, "subject_kind": subject.kind,
-                "training_terrain": training_terrain.name, "backend": backend, "episodes": episodes, "seed": seed,
-                "steps": steps or base.episode_steps,
-                "device": device.platform if device.device_kind == device.platform
-                else f"{device.platform}: {device.device_kind}",
-                "created_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "wall_s": round(time.time() - t_start, 1),
-                "complete": complete, "rows": list(rows)}
+        devices = sorted({r.get("device", device_name) for r in rows} | {device_name})
+        return dict(head, device=", ".join(devices), created_at=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                    wall_s=round(earlier_wall_s + time.time() - t_start, 1), complete=complete,
+                    rows=sorted(rows, key=lambda r: wanted.index(r["case"])))
 
     def finished_case():
         if on_row is not None:
             on_row(report(False))
 
+    done = {r["case"] for r in rows}
     for sc in chosen:
+        if sc.name in done:
+            continue
         t0 = time.time()
         config = dataclasses.replace(base, scenario=sc.name, terrain=sc.terrain or base.terrain)
         if backend == "mujoco" and (sc.vibration is not None or sc.impacts is not None):
             log(f"{sc.name}: skipped (vibrating floor / balls exist in MJX only)")
             rows.append({"case": sc.name, "kind": "scenario", "description": sc.description,
-                         "terrain": config.terrain, "skipped": "MJX only"})
+                         "terrain": config.terrain, "skipped": "MJX only", "device": device_name})
             continue
         pol, dft = (_mjx_case(subject, config, episodes, seed, steps)[0] if backend == "mjx"
                     else _mujoco_case(subject, config, episodes, seed, steps))
         rows.append({"case": sc.name, "kind": "scenario", "description": sc.description, "terrain": config.terrain,
-                     "policy": pol, "default": dft, "wall_s": round(time.time() - t0, 1)})
+                     "policy": pol, "default": dft, "wall_s": round(time.time() - t0, 1), "device": device_name})
         log(f"{sc.name}: policy success {pol['success_rate']:.2f} no-fall {pol['no_fall_rate']:.2f}; default "
             f"success {dft['success_rate']:.2f} no-fall {dft['no_fall_rate']:.2f} ({time.time() - t0:.0f} s)")
         finished_case()
-    terrains = heldout_terrains(training_terrain, heldout, scales)
+    terrains = [t for t in terrains if t.name not in done]
     if terrains:
         t0 = time.time()
         config = dataclasses.replace(base, scenario=scenarios.DEFAULT_SCENARIO)
@@ -204,7 +235,7 @@ def run(subject: Subject, scenario_names: Sequence[str], episodes: int = 128, se
         for t, (pol, dft) in zip(terrains, pairs):
             rows.append({"case": t.name, "kind": "heldout", "terrain": t.name,
                          "description": f"platform heights {', '.join(f'{h * 100:.2f}' for h in t.heights)} cm",
-                         "policy": pol, "default": dft})
+                         "policy": pol, "default": dft, "device": device_name})
             log(f"{t.name}: policy success {pol['success_rate']:.2f}; default success {dft['success_rate']:.2f}")
         log(f"held-out terrains: {time.time() - t0:.0f} s")
     return report(True)

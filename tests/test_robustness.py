@@ -50,6 +50,36 @@ def test_report_for_the_committed_policy(tmp_path, capsys, monkeypatch):
     # Saved after the scenario (partial, marked so), then complete at the end.
     assert [(len(r["rows"]), r["complete"]) for r, _ in written] == [(1, False), (2, True)]
     assert "PARTIAL" in written[0][1] and "PARTIAL" not in md and report["complete"] is True
+    assert all(r["device"] == report["device"] for r in report["rows"])
+
+    # The folder now holds a report: a rerun must say what to do with it.
+    args = [str(POLICY), "--scenarios", "turn_left", "--episodes", "2", "--steps", "2", "--heldout", "1",
+            "--scales", "0.5", "--out", str(out), "--jax-cache", ""]
+    assert cli.main(args) == 2 and "--resume" in capsys.readouterr().err
+    assert cli.main(args[:4] + ["3"] + args[5:] + ["--resume"]) == 2  # other settings: not comparable
+    assert "episodes: 2 there, 3 now" in capsys.readouterr().err
+
+    # Cut off after the scenario: --resume evaluates only the held-out terrain, elsewhere.
+    partial = dict(report, complete=False, device="gpu: elsewhere",
+                   rows=[dict(cases["turn_left"], device="gpu: elsewhere")])
+    (out / "report.json").write_text(json.dumps(partial))
+    evaluated = []
+
+    def fake_case(subject, config, episodes, seed, steps, systems=(None,)):
+        evaluated.append((config.scenario, len(systems)))
+        return [(cases["paper_x4_perm1_x0.5"]["policy"], cases["paper_x4_perm1_x0.5"]["default"])] * len(systems)
+
+    monkeypatch.setattr(robustness, "_mjx_case", fake_case)
+    assert cli.main(args + ["--resume"]) == 0
+    resumed = json.loads((out / "report.json").read_text())
+    assert evaluated == [("staircase", 1)]  # the held-out systems only, turn_left kept
+    assert [r["case"] for r in resumed["rows"]] == ["turn_left", "paper_x4_perm1_x0.5"]
+    assert resumed["rows"][0] == partial["rows"][0] and resumed["complete"] is True
+    assert "gpu: elsewhere" in resumed["device"] and report["device"] in resumed["device"]
+    assert resumed["wall_s"] >= report["wall_s"]
+    (out / "report.json").write_text("[1, 2]")
+    assert cli.main(args + ["--resume"]) == 2 and "not a robustness report" in capsys.readouterr().err
+    assert cli.main(args + ["--overwrite"]) == 0 and len(evaluated) == 3  # replaced: both cases again
 
 
 def test_bad_input_exits_2(tmp_path, capsys):

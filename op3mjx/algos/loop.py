@@ -346,8 +346,8 @@ def train(
         docstring; ``checkpoint_every`` is in updates (None: at eval points
         and at the end).
       time_budget_s: stop at the first chunk boundary after this many
-        seconds of the host loop (its first chunk's compile included), with
-        a checkpoint there; the host loop then stops every
+        seconds since this call began (env reset, init and every compile
+        included), with a checkpoint there; the host loop then stops every
         ``ceil(total_updates / BUDGET_CHUNKS)`` updates too, so it overshoots
         by at most one such chunk.  None: run all updates.
 
@@ -357,6 +357,7 @@ def train(
       ``'env_steps'`` and ``'update_step'``; ``'stopped_by_time_budget'``
       when ``time_budget_s`` ended it early).
     """
+    t_begin = time.time()  # the time budget counts from here
     if time_budget_s is not None and not time_budget_s > 0:
         raise ValueError(f"time_budget_s must be > 0 seconds, got {time_budget_s}")
     if isinstance(algorithm, str):
@@ -451,7 +452,7 @@ def train(
         ts_host, metrics = _host_loop(
             step_fn, devices, ts_host, env_host, total_updates, steps_per_update,
             num_evals, checkpoint_every, checkpointer, meta, evaluator,
-            make_policy, progress_fn, policy_params_fn, time_budget_s)
+            make_policy, progress_fn, policy_params_fn, time_budget_s, t_begin)
     finally:
         if checkpointer is not None:
             checkpointer.close()
@@ -531,9 +532,8 @@ def _chunk_metrics(msum, ssum, n: int, dt: float, steps_per_update: int,
 def _host_loop(step_fn, devices, ts_host, env_host, total_updates: int,
                steps_per_update: int, num_evals: int,
                checkpoint_every: Optional[int], checkpointer, meta, evaluator,
-               make_policy, progress_fn, policy_params_fn, time_budget_s=None):
-    """Run chunks up to ``total_updates`` (or the time budget); checkpoint / eval / report."""
-    t_loop = time.time()
+               make_policy, progress_fn, policy_params_fn, time_budget_s, t_begin):
+    """Run chunks up to ``total_updates`` (or ``time_budget_s`` after ``t_begin``); checkpoint / eval / report."""
     ndev = len(devices)
     start = int(ts_host.update_step)
     ts_dev, env_dev = _to_devices((_replicate(ts_host, ndev), _split_envs(env_host, ndev)), devices)
@@ -581,7 +581,7 @@ def _host_loop(step_fn, devices, ts_host, env_host, total_updates: int,
         # Report before checkpointing: a kill in between then leaves a report past the latest
         # checkpoint (which a resume redoes and replaces), never a checkpoint without its report.
         over_budget = (time_budget_s is not None and current < total_updates
-                       and time.time() - t_loop >= time_budget_s)
+                       and time.time() - t_begin >= time_budget_s)
         if over_budget:
             metrics["stopped_by_time_budget"] = True
         progress_fn(env_steps, metrics)
