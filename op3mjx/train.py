@@ -7,7 +7,7 @@ CLI::
         [--set learning_rate=1e-3 --set env.step_length=0.02 --set net.policy_hidden_layer_sizes=64,64] \\
         [--episode-steps 50] [--eval-episodes 64] [--checkpoint-every 10] [--num-evals 20] [--resume] \\
         [--randomize [--set env.randomization.kp_scale=0.8,1.2]] [--set env.scenario=vibrating] \\
-        [--time-budget 300]
+        [--time-budget 300] [--init-from runs/earlier_stage]
 
     python -m op3mjx.train --algo trpo --list-keys      # every --set key with its type and default
 
@@ -77,7 +77,7 @@ import numpy as np
 
 from op3mjx import env as env_lib
 from op3mjx import preprocess as preprocess_lib
-from op3mjx import run_io, scene
+from op3mjx import gait, run_io, scene
 from op3mjx.algos import ALGORITHMS, CheckpointError, CheckpointMismatchError
 
 FORMAT = "op3mjx.train/1"
@@ -143,6 +143,11 @@ class RunConfig:
     time_budget_s: the training loop stops (with a checkpoint) at its first stop after this many seconds and
       the run is then evaluated and saved as if complete, with `stopped_by_time_budget` in the summary;
       `--resume` continues it towards `timesteps`. Not part of the run's identity.
+    init_from: a finished run dir (policy.json + params.msgpack) whose trained (normalizer, policy, value)
+      params start this run instead of a fresh init: a warm start, for curriculum stages (e.g. `paper`, then
+      `paper_x4`) or fine-tuning in a scenario. Same network and observation size required; optimiser state
+      and step count start fresh. A resumed run continues from its checkpoint instead. Not for ppo_brax;
+      not part of the run's identity.
     """
 
     algo: str
@@ -164,6 +169,7 @@ class RunConfig:
     eval_seed: int = EVAL_SEED
     randomize: bool = False  # per-env domain randomisation (op3mjx.randomize), default ranges
     time_budget_s: float | None = None  # stop training after this wall-clock (s, compile included); not ppo_brax
+    init_from: str | None = None  # warm start from this finished run dir's params; not ppo_brax
 
 
 @dataclasses.dataclass(frozen=True)
@@ -451,6 +457,13 @@ def validate(config: RunConfig) -> Plan:
         raise RunConfigError(f"--time-budget needs one of our training loops ({', '.join(LOOP_ALGOS)}); "
                              f"brax's ppo.train ({algo}) cannot stop early")
 
+    if cfg.init_from is not None:
+        if not isinstance(cfg.init_from, (str, os.PathLike)) or not str(cfg.init_from):
+            raise RunConfigError("init_from (--init-from) must be a non-empty path")
+        if algo not in LOOP_ALGOS:
+            raise RunConfigError(f"--init-from needs one of our training loops ({', '.join(LOOP_ALGOS)}), "
+                                 f"not {algo}")
+
     # algorithm hyperparameters
     config_cls = ALGORITHMS[algo].config_cls
     hints = typing.get_type_hints(config_cls)
@@ -503,8 +516,11 @@ def validate(config: RunConfig) -> Plan:
         total_updates = epochs * math.ceil(timesteps / (epochs * steps_per_update))
         planned = total_updates * steps_per_update
 
+    if cfg.init_from is not None:
+        _check_init_from(Path(cfg.init_from), net, env_lib.observation_size(env_config))
+
     normalized = dataclasses.replace(
-        cfg, out_dir=str(cfg.out_dir), num_envs=num_envs, timesteps=timesteps, seed=seed,
+        cfg, out_dir=str(cfg.out_dir), init_from=None if cfg.init_from is None else str(cfg.init_from), num_envs=num_envs, timesteps=timesteps, seed=seed,
         episode_steps=episode_steps, eval_episodes=eval_episodes, checkpoint_every=checkpoint_every,
         num_evals=num_evals, train_eval_envs=train_eval_envs, eval_seed=eval_seed,
         algo_overrides=tuple(sorted(algo_kwargs.items())),
@@ -513,6 +529,25 @@ def validate(config: RunConfig) -> Plan:
     return Plan(config=normalized, algo_config=algo_config, env_config=env_config, network=net,
                 num_devices=ndev, steps_per_update=steps_per_update, total_updates=total_updates,
                 planned_env_steps=planned, brax_num_evals=brax_num_evals)
+
+
+def _check_init_from(run_dir: Path, network: NetworkConfig, obs_size: int) -> None:
+    """--init-from must name a finished run whose params fit this run's networks (checked on policy.json)."""
+    for name in (POLICY_FILE, PARAMS_FILE):
+        if not (run_dir / name).is_file():
+            raise RunConfigError(f"--init-from {run_dir}: {name} not found (a finished op3mjx.train run dir "
+                                 "is needed: params are written when training ends)")
+    try:
+        info = run_io.read_json(run_dir / POLICY_FILE)
+        theirs = from_dict(NetworkConfig, info["network"], "net")
+        their_obs, their_act = int(info["observation_size"]), int(info["action_size"])
+    except (ValueError, KeyError, TypeError) as e:
+        raise RunConfigError(f"--init-from {run_dir}: unreadable {POLICY_FILE} ({e})") from e
+    differ = [f"{k} {a!r} there, {b!r} here" for k, a, b in (
+        ("network", theirs, network), ("observation size", their_obs, obs_size),
+        ("action size", their_act, len(gait.POLICY_PARAM_NAMES))) if a != b]
+    if differ:
+        raise RunConfigError(f"--init-from {run_dir}: its params do not fit this run (" + "; ".join(differ) + ")")
 
 
 # ----------------------------------------------------------------------------------- run directory ---
@@ -668,6 +703,8 @@ def to_argv(config: RunConfig) -> list[str]:
         argv.append("--randomize")
     if c.time_budget_s is not None:
         argv += ["--time-budget", repr(float(c.time_budget_s))]
+    if c.init_from is not None:
+        argv += ["--init-from", str(c.init_from)]
     if c.resume:
         argv.append("--resume")
     return argv
@@ -1078,6 +1115,9 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
                       num_eval_envs=max(cfg.train_eval_envs, 1), checkpoint_dir=str(out / CHECKPOINT_SUBDIR),
                       checkpoint_every=cfg.checkpoint_every, resume=True, max_to_keep=MAX_CHECKPOINTS,
                       time_budget_s=cfg.time_budget_s)
+        if cfg.init_from is not None and not resuming:
+            kwargs["init_params"] = load_run(cfg.init_from).params
+            _log(f"warm start from {cfg.init_from}")
     else:
         if cfg.checkpoint_every is not None:
             _log("ppo_brax does not checkpoint (no exact resume): --checkpoint-every is ignored")
@@ -1119,6 +1159,7 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
         "algo": cfg.algo, "preprocess": cfg.preprocess, "terrain": cfg.terrain, "num_envs": cfg.num_envs,
         "seed": cfg.seed, "requested_timesteps": cfg.timesteps, "env_steps": env_steps,
         "time_budget_s": cfg.time_budget_s,
+        "init_from": cfg.init_from,
         "stopped_by_time_budget": bool(final_metrics.get("stopped_by_time_budget", False)),
         "physics_steps": env_steps * PHYSICS_STEPS_PER_ENV_STEP, "updates": env_steps // plan.steps_per_update,
         "sessions": session + 1, "resumed_from_env_steps": state.start_env_steps,
@@ -1199,6 +1240,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--time-budget", type=float, default=None, metavar="SECONDS",
                    help="stop training after SECONDS of wall-clock (compile included), then evaluate and save "
                         "as usual; --resume continues it (not for ppo_brax)")
+    p.add_argument("--init-from", default=None, metavar="RUN_DIR",
+                   help="start from the trained params of this finished run (same network and observation "
+                        "size; e.g. a curriculum stage); not for ppo_brax")
     p.add_argument("--randomize", action="store_true",
                    help="per-env domain randomisation (op3mjx.randomize; ranges: --set env.randomization.<field>)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -1225,7 +1269,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
                      episode_steps=args.episode_steps, eval_episodes=args.eval_episodes,
                      checkpoint_every=args.checkpoint_every, num_evals=args.num_evals,
                      train_eval_envs=args.train_eval_envs, eval_seed=args.eval_seed, randomize=args.randomize,
-                     time_budget_s=args.time_budget)
+                     time_budget_s=args.time_budget, init_from=args.init_from)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -265,3 +265,24 @@ def test_time_budget_stops_early_with_a_checkpoint_and_resume_finishes(tmp_path)
     assert [h[1] for h in rest] == [total]
     with pytest.raises(ValueError, match="time_budget_s"):
         probe.train_probe("a2c", total * per_update, time_budget_s=0.0)
+
+
+def test_warm_start_continues_from_the_given_params():
+    """init_params: the first update's episodes already score like the trained policy (a fresh start
+    scores like a random one), the params are the given ones (tiny step size), and params of other
+    networks are refused before training."""
+    cfg = ALGORITHMS["ppo"].config_cls(**probe.PROBE_HPARAMS["ppo"])
+    per_update = probe.PROBE_COMMON["num_envs"] * cfg.unroll_length
+    _, trained, history = probe.train_probe("ppo")
+    _, warm, warm_history = probe.train_probe("ppo", per_update, num_evals=1, init_params=trained,
+                                              learning_rate=1e-12)
+    _, _, fresh_history = probe.train_probe("ppo", per_update, num_evals=1)
+    random_return = probe.random_policy_return(episode_length=20)
+    assert history[-1][2] > random_return + 10.0
+    assert warm_history[0][2] > random_return + 10.0 and warm_history[0][2] > fresh_history[0][2] + 8.0
+    for got, want in zip(jax.tree_util.tree_leaves(warm[1:]), jax.tree_util.tree_leaves(trained[1:])):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-6)
+    with pytest.raises(ValueError, match="init_params"):
+        probe.train_probe("ppo", per_update, init_params=trained[:2])
+    with pytest.raises(ValueError, match="init_params"):
+        probe.train_probe("ppo", per_update, init_params=(trained[0], trained[2], trained[2]))

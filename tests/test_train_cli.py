@@ -432,3 +432,35 @@ def test_time_budget_stops_saves_and_resumes_to_the_straight_run(tiny_run, tmp_p
     a, b = train.load_run(tiny_run), train.load_run(out)
     for x, y in zip(jax.tree_util.tree_leaves(a.params), jax.tree_util.tree_leaves(b.params)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_init_from_warm_starts_and_refuses_params_that_do_not_fit(tiny_run, tmp_path, capsys):
+    """One update from the tiny run's params stays close to them (a fresh init is far); runs whose networks
+    or observations differ, unfinished dirs and ppo_brax are refused before anything is built."""
+    out = tmp_path / "warm"
+    proc = _cli(TINY + ["--out", out, "--no-progress", "--init-from", tiny_run, "--time-budget", "0.001"])
+    assert proc.returncode == 0, proc.stdout[-5000:]
+    assert "warm start from" in proc.stdout
+    summary = run_io.read_json(out / "summary.json")
+    assert summary["init_from"] == str(tiny_run) and summary["env_steps"] == PER_UPDATE
+    config = run_io.read_json(out / "config.json")
+    assert "--init-from" in config["cli"]
+    a, b = train.load_run(tiny_run), train.load_run(out)
+    nets = train._build_networks(a.network, a.observation_size, a.action_size)
+    fresh = train._params_template(nets, a.observation_size)
+
+    def policy_gap(p, q):
+        return max(float(np.abs(np.asarray(x) - np.asarray(y)).max())
+                   for x, y in zip(jax.tree_util.tree_leaves(p[1]), jax.tree_util.tree_leaves(q[1])))
+    assert policy_gap(b.params, a.params) < 0.25 * policy_gap(fresh, a.params)
+
+    def refused(extra, message):
+        t0 = time.time()
+        rc = train.main([str(x) for x in TINY + ["--out", tmp_path / "refused", *extra]])
+        err = capsys.readouterr().err
+        assert rc == 2 and re.search(message, err), err
+        assert time.time() - t0 < 30 and not (tmp_path / "refused").exists()
+    refused(["--init-from", tiny_run, "--set", "env.observe_gait_step=true"], r"observation size \d+ there, \d+ here")
+    refused(["--init-from", tiny_run, "--set", "net.policy_hidden_layer_sizes=8"], r"network .* there")
+    refused(["--init-from", tmp_path / "nowhere"], r"policy.json not found")
+    refused(["--init-from", tiny_run, "--algo", "ppo_brax"], r"--init-from needs one of our training loops")

@@ -319,6 +319,7 @@ def train(
     resume: bool = False,
     max_to_keep: Optional[int] = 3,
     time_budget_s: Optional[float] = None,
+    init_params: Optional[Tuple[Any, Any, Any]] = None,
     **hyperparams: Any,
 ):
     """Train ``algorithm`` on ``environment`` (see module docstring).
@@ -350,6 +351,11 @@ def train(
         included), with a checkpoint there; the host loop then stops every
         ``ceil(total_updates / BUDGET_CHUNKS)`` updates too, so it overshoots
         by at most one such chunk.  None: run all updates.
+      init_params: ``(normalizer_params, policy_params, value_params)`` of an
+        earlier run (same networks and observation size) to start from
+        instead of a fresh init (warm start, e.g. a terrain curriculum); the
+        optimiser state, step count and key are fresh.  A checkpoint in
+        ``checkpoint_dir`` (``resume=True``) takes precedence.
 
     Returns:
       ``(make_policy, (normalizer_params, policy_params, value_params),
@@ -421,6 +427,8 @@ def train(
             update_step=jnp.zeros((), jnp.int32), key=key_train)
 
     ts_host = _host(init_train_state(key_policy, key_value, key_train))
+    if init_params is not None:
+        ts_host = _warm_start(algorithm, config, ts_host, init_params)
     env_host = _merge_envs(env_state)
     del env_state
 
@@ -464,6 +472,28 @@ def train(
 def _inference_params(ts: TrainState):
     """brax's (normalizer_params, policy_params, value_params)."""
     return (ts.normalizer_params, ts.params.policy, ts.params.value)
+
+
+def _warm_start(algorithm, config, ts: TrainState, init_params) -> TrainState:
+    """``ts`` with the given (normalizer, policy, value) params and an optimiser state made for them."""
+    new = (ts.normalizer_params, ts.params.policy, ts.params.value)
+    try:
+        init_params = tuple(init_params)
+        if len(init_params) != 3:
+            raise ValueError(f"{len(init_params)} parts")
+        for got, want in zip(init_params, new):
+            got_leaves, got_tree = jax.tree_util.tree_flatten(got)
+            want_leaves, want_tree = jax.tree_util.tree_flatten(want)
+            if got_tree != want_tree or any(np.shape(g) != np.shape(w) for g, w in zip(got_leaves, want_leaves)):
+                raise ValueError("structure or shapes differ")
+    except (TypeError, ValueError) as err:
+        raise ValueError("init_params must be (normalizer_params, policy_params, value_params) of the same "
+                         f"networks and observation size as this run ({err})") from None
+    normalizer, policy, value = jax.tree_util.tree_map(
+        lambda g, w: np.asarray(g, dtype=np.asarray(w).dtype), init_params, new)
+    params = ppo_losses.PPONetworkParams(policy=policy, value=value)
+    return ts.replace(params=params, normalizer_params=normalizer,
+                      opt_state=_host(algorithm.init_opt_state(config, params)))
 
 
 def _merge_envs(env_dev):
