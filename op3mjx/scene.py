@@ -102,6 +102,9 @@ def get_terrain(terrain: str | TerrainConfig) -> TerrainConfig:
     return TERRAIN_PRESETS[terrain]
 
 
+SOLVERS = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}  # SimConfig.solver
+
+
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
     """Physics settings.
@@ -119,6 +122,8 @@ class SimConfig:
       videos). Off for training: falls end the episode by height/tilt thresholds anyway, and the
       seven extra contacts cost MJX time.
     force_limit: servo torque limit (N m); 5.0 is the public model's fit, the XM430 stalls at ~4.1.
+    solver: constraint solver, one of SOLVERS: "newton" (MuJoCo's default) or "cg" (conjugate gradient:
+      cheaper iterations, so it needs more of them; see benchmarks/README.md for the measured trade-off).
     """
 
     timestep: float = 0.3 / 128
@@ -126,10 +131,13 @@ class SimConfig:
     ls_iterations: int = 4
     body_contacts: bool = False
     force_limit: float = 5.0
+    solver: str = "newton"
 
     def __post_init__(self):
         if self.timestep <= 0 or self.iterations < 1 or self.ls_iterations < 1 or self.force_limit <= 0:
             raise ValueError(f"invalid SimConfig: {self}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"unknown solver {self.solver!r}; valid: {', '.join(SOLVERS)}")
 
 
 def _load_robot_spec() -> mujoco.MjSpec:
@@ -199,6 +207,7 @@ def build_spec(terrain: str | TerrainConfig = "flat", sim: SimConfig = SimConfig
     spec.modelname = f"op3_{terrain.name}"
     spec.option.timestep = sim.timestep
     spec.option.iterations = sim.iterations
+    spec.option.solver = SOLVERS[sim.solver]
     spec.option.ls_iterations = sim.ls_iterations
     for actuator in spec.actuators:
         actuator.forcerange = [-sim.force_limit, sim.force_limit]

@@ -68,6 +68,18 @@ def test_walks_at_the_xm430_torque_limit():
     assert not result.fell and result.distance_m > 1.5
 
 
+def test_conjugate_gradient_solver_walks_straight_with_three_iterations():
+    """SimConfig.solver reaches the model, and CG at 3 iterations keeps the 10 s walk on course."""
+    sim = scene.SimConfig(solver="cg", iterations=3)
+    assert scene.build_model(scene.get_terrain("flat"), sim).opt.solver == mujoco.mjtSolver.mjSOL_CG
+    assert scene.build_model(scene.get_terrain("flat")).opt.solver == mujoco.mjtSolver.mjSOL_NEWTON
+    result = walk.walk("flat", 10.0, 0.02, sim=sim)
+    assert not result.fell and result.distance_m > 1.2
+    assert result.drift_m <= 0.15 and result.heading_change_deg <= 10.0
+    with pytest.raises(ValueError, match="newton, cg"):
+        scene.SimConfig(solver="pgs")
+
+
 @pytest.mark.parametrize("angle_deg", [0, 45, 90, 135, 180, 225, 270, 315])
 def test_survives_a_velocity_kick(angle_deg):
     """0.3 m/s trunk kick in double support (2.25 s = settle + 3.5 periods: mid-DSP, phase T/2).
