@@ -25,20 +25,33 @@ count to the observation, which makes the step schedule a function of it).
     python -m experiments.oracle_gait_search --around /tmp/oracle.json --samples 300 --out /tmp/oracle_refined.json
     python -m experiments.oracle_gait_search --trigger step --around results/oracle_gait_search/paper_x4.json \
         --sigma 0 --samples 1 --offsets=-0.05,-0.025,0,0.025,0.05      # re-check the step schedule
+    python -m experiments.oracle_gait_search --mjx-check results/oracle_gait_search/paper_x4.json \
+        --mjx-episodes 32 --out results/oracle_gait_search/paper_x4_mjx_step_schedule.json
+
+`--mjx-check` runs the file's step schedule in the MJX training env itself (`OP3Env` with the episode
+clock observed, `rollout.evaluate`, the training evaluation's start offsets) as a jnp policy of the
+observation alone: the schedule is then exactly something a clock-observing policy can represent. On
+paper_x4 (2026-12-16, this repo's CPU, 32 episodes) it crosses 23 of 32 (72%; 90% in native MuJoCo):
+MJX contact differs enough from the C engine's to cost some crossings, and a learned policy would have
+to refine the schedule, not only copy it, to reach 80% there.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 
-from op3mjx import deploy, evaluate, gait, scene
-from op3mjx.env import EnvConfig
+import jax.numpy as jnp
+
+from op3mjx import deploy, evaluate, gait, rollout, scene
+from op3mjx.env import EnvConfig, OP3Env
 
 POLICY_DIR = Path(__file__).resolve().parent.parent / "assets" / "policies" / "ppo_paper_x4"  # gait mapping only
 
@@ -131,6 +144,35 @@ def evaluate_candidate(policy, model, config: EnvConfig, candidate: dict, offset
             "climb_steps_per_episode": climbs / len(offsets)}
 
 
+def clock_schedule_policy(episode_steps: int, climb_action, cruise_action, climb_at):
+    """jnp policy `(obs, key) -> (6,) action` for an `OP3Env` that observes its episode clock (the last
+    observation entry, `env.gait_step_feature`): `climb_action` on the gait steps in `climb_at` (0 = the
+    first), `cruise_action` on all others."""
+    climb_at = jnp.asarray(sorted(climb_at), jnp.int32)
+    climb_action, cruise_action = jnp.asarray(climb_action, jnp.float32), jnp.asarray(cruise_action, jnp.float32)
+
+    def act(obs, key):
+        step = jnp.round((obs[-1] + 1.0) * episode_steps / 2.0).astype(jnp.int32)
+        return jnp.where(jnp.any(step == climb_at), climb_action, cruise_action)
+
+    return act
+
+
+def check_step_schedule_mjx(policy: deploy.Policy, terrain: str, schedule: dict, episodes: int,
+                            seed: int) -> dict:
+    """The step-timed `schedule` (a result row with climb_at) in the MJX training env, `episodes` episodes
+    from the training evaluation's start offsets of `seed`: `rollout.EvalResult.summary()` + per-episode
+    success."""
+    if not schedule.get("climb_at"):
+        raise ValueError("--mjx-check needs a step-timed schedule (a result with climb_at, from --trigger step)")
+    config = dataclasses.replace(evaluate.env_config_for(policy, terrain), observe_gait_step=True)
+    names = gait.POLICY_PARAM_NAMES
+    actions = {k: policy.values_to_action(np.array([schedule[k][n] for n in names])) for k in ("climb", "cruise")}
+    act = clock_schedule_policy(config.episode_steps, actions["climb"], actions["cruise"], schedule["climb_at"])
+    result = rollout.evaluate(OP3Env(config), act, num_episodes=episodes, seed=seed)
+    return {**result.summary(), "success_per_episode": result.success.astype(int).tolist()}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--terrain", default="paper_x4", choices=tuple(scene.TERRAIN_PRESETS))
@@ -143,9 +185,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--around", help="a JSON file this script wrote: perturb its best result instead of sampling")
     p.add_argument("--sigma", type=float, default=0.1, help="with --around: perturbation, x each range")
     p.add_argument("--out", help="JSON file for the results (sorted, best first)")
+    p.add_argument("--mjx-check", metavar="JSON", help="instead of searching: run this file's step schedule "
+                   "(its step_schedule, else its best result with climb_at) in the MJX env")
+    p.add_argument("--mjx-episodes", type=int, default=32, help="with --mjx-check: episodes")
+    p.add_argument("--eval-seed", type=int, default=20240601, help="with --mjx-check: the start offsets' seed "
+                   "(default: op3mjx.train's final evaluation)")
     args = p.parse_args(argv)
-    if args.samples < 1:
-        p.error("--samples must be >= 1")
+    if args.samples < 1 or args.mjx_episodes < 1:
+        p.error("--samples and --mjx-episodes must be >= 1")
+    if args.mjx_check:
+        return _mjx_check(args)
     offsets = [float(v) for v in args.offsets.split(",")]
     policy = deploy.Policy.load(POLICY_DIR)
     config = EnvConfig(terrain=args.terrain, preprocess=policy.preprocessing)
@@ -172,6 +221,28 @@ def main(argv: list[str] | None = None) -> int:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(report, indent=1))
     print(json.dumps(results[0], indent=1))
+    return 0
+
+
+def _mjx_check(args: argparse.Namespace) -> int:
+    try:
+        found = json.loads(Path(args.mjx_check).read_text())
+        schedule = found["step_schedule"]["candidate"] if "step_schedule" in found else found["results"][0]
+    except (OSError, ValueError, KeyError, IndexError) as err:
+        sys.exit(f"--mjx-check {args.mjx_check}: not a results file of this script ({err})")
+    t0 = time.time()
+    try:
+        summary = check_step_schedule_mjx(deploy.Policy.load(POLICY_DIR), args.terrain, schedule,
+                                          args.mjx_episodes, args.eval_seed)
+    except ValueError as err:
+        sys.exit(str(err))
+    report = {"what": "the step-timed schedule of --mjx-check in the MJX training env (clock observed)",
+              "source": str(args.mjx_check), "terrain": args.terrain, "eval_seed": args.eval_seed,
+              "schedule": schedule, "seconds": time.time() - t0, "device": str(jax.devices()[0]), **summary}
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(report, indent=1, default=float))
+    print(json.dumps({k: report[k] for k in ("episodes", "success_rate", "mean_distance_m", "seconds")}))
     return 0
 
 

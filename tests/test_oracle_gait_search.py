@@ -88,3 +88,23 @@ def test_committed_step_schedule_crosses_x4(policy):
     assert result["crossed"] == 2 and result["climb_steps_per_episode"] == 3  # done before the later climbs
     two = og.evaluate_candidate(policy, model, config, dict(cand, climb_at=(0, 1)), [0.0, 0.025])
     assert two["crossed"] == 0
+
+
+def test_clock_schedule_policy_reads_the_step_from_the_episode_clock():
+    from op3mjx.env import gait_step_feature
+    climb, cruise = np.full(6, 0.5, np.float32), np.full(6, -0.25, np.float32)
+    act = og.clock_schedule_policy(50, climb, cruise, climb_at=(0, 1, 2, 7))
+    for k in range(12):
+        obs = np.array([0.3, -2.0, gait_step_feature(k, 50)], np.float32)
+        np.testing.assert_array_equal(np.asarray(act(obs, None)), climb if k in (0, 1, 2, 7) else cruise, err_msg=str(k))
+
+
+def test_mjx_check_refuses_a_position_schedule_and_a_bad_file(tmp_path):
+    position = tmp_path / "position.json"
+    position.write_text(json.dumps({"results": [{"climb_at": None}]}))
+    with pytest.raises(SystemExit, match="step-timed"):
+        og.main(["--mjx-check", str(position)])
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(SystemExit, match="not a results file"):
+        og.main(["--mjx-check", str(bad)])
