@@ -32,8 +32,8 @@ count to the observation, which makes the step schedule a function of it).
 clock observed, `rollout.evaluate`, the training evaluation's start offsets) as a jnp policy of the
 observation alone: the schedule is then exactly something a clock-observing policy can represent. On
 paper_x4 (2026-12-16, this repo's CPU, 32 episodes) it crosses 23 of 32 (72%; 90% in native MuJoCo):
-MJX contact differs enough from the C engine's to cost some crossings, and a learned policy would have
-to refine the schedule, not only copy it, to reach 80% there.
+the physics differences between MJX and the C engine (and the other start offsets) cost some crossings,
+and a learned policy would have to improve on the schedule, not only copy it, to reach 80% there.
 """
 
 from __future__ import annotations
@@ -46,9 +46,8 @@ import time
 from pathlib import Path
 
 import jax
-import numpy as np
-
 import jax.numpy as jnp
+import numpy as np
 
 from op3mjx import deploy, evaluate, gait, rollout, scene
 from op3mjx.env import EnvConfig, OP3Env
