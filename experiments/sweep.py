@@ -52,7 +52,6 @@ import dataclasses
 import importlib.metadata
 import importlib.util
 import json
-import math
 import os
 import shlex
 import sys
@@ -64,6 +63,7 @@ from typing import Any, Sequence
 
 from experiments import paper_results as paper
 from experiments import tables
+from op3mjx import run_io
 
 FORMAT = "experiments.sweep/1"
 VALID_ALGOS = ("ppo", "trpo", "a2c")  # the study's three (ppo_brax cannot resume exactly)
@@ -357,7 +357,7 @@ def write_config(plan: Plan, argv: list[str], env_vars: dict) -> dict:
         **env_vars, **info, "sessions": sessions,
     }
     plan.out.mkdir(parents=True, exist_ok=True)
-    tables.atomic_write_text(plan.out / CONFIG_FILE, json.dumps(_jsonable(config), indent=2) + "\n")
+    run_io.write_json(plan.out / CONFIG_FILE, config)
     return config
 
 
@@ -370,33 +370,7 @@ def to_argv(plan: Plan) -> list[str]:
                 ["--scenario", s["scenario"]] if s.get("scenario") else [])
 
 
-def _jsonable(obj: Any) -> Any:
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: _jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, Path):
-        return str(obj)
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if obj is None or isinstance(obj, (str, int, float, bool)):
-        return obj
-    try:
-        import numpy as np
-        if isinstance(obj, np.generic):
-            return _jsonable(obj.item())
-    except ImportError:
-        pass
-    return repr(obj)
-
-
 # -------------------------------------------------------------------------------------------- jobs ---
-
-def _write_json(path: Path, obj: Any) -> None:
-    tables.atomic_write_text(path, json.dumps(_jsonable(obj), indent=2) + "\n")
-
 
 def _write_records(path: Path, result) -> None:
     """Episode 0's per-step records -> npz (atomic): acc (T, 128, 3) m/s^2, gait (T, 6) SI (the six policy
@@ -409,17 +383,7 @@ def _write_records(path: Path, result) -> None:
     np.savez(buf, acc=rec["acc"][:, 0], gait=rec["gait"][:, 0], x=rec["x"][:, 0], active=rec["active"][:, 0],
              episode_return=result.returns[0], success=result.success[0], fell=result.fell[0],
              length=result.length[0], acc_std=result.acc_std[0])
-    tmp = path.with_name(f".{path.name}.tmp.{os.getpid()}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        with open(tmp, "wb") as f:
-            f.write(buf.getvalue())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    run_io.atomic_write_bytes(path, buf.getvalue())
 
 
 def record_done(path_json: Path) -> bool:
@@ -439,8 +403,8 @@ def run_baseline(out: Path, env_config, eval_episodes: int, eval_seed: int) -> d
     summary = {"policy": "default gait (action 0)", "eval": result.summary(), "eval_episodes": eval_episodes,
                "eval_seed": eval_seed, "env_config": env_config, "eval_time_s": time.time() - t0,
                "records": str(rec.relative_to(out))}
-    _write_json(out / BASELINE_FILE, summary)
-    _write_json(rec.with_suffix(".json"), summary)
+    run_io.write_json(out / BASELINE_FILE, summary)
+    run_io.write_json(rec.with_suffix(".json"), summary)
     return summary
 
 
@@ -465,7 +429,7 @@ def run_cell(cell: Cell, out: Path, progress: bool) -> dict:
         result = rollout.evaluate(env_lib.OP3Env(env_config), policy, num_episodes=cfg.eval_episodes,
                                   seed=cfg.eval_seed, record_episodes=1)
         _write_records(rec_json.with_suffix(".npz"), result)
-        _write_json(rec_json, {"cell": cell.name, "algo": cell.algo, "preprocess": cell.preprocess,
+        run_io.write_json(rec_json, {"cell": cell.name, "algo": cell.algo, "preprocess": cell.preprocess,
                                "seed": cell.seed, "eval": result.summary(), "eval_episodes": cfg.eval_episodes,
                                "eval_seed": cfg.eval_seed, "eval_time_s": time.time() - t1})
         status += " + records"
@@ -518,7 +482,7 @@ def write_summaries(plan: Plan, config: dict) -> list[dict]:
             raise RuntimeError(f"{r['run_dir']} was evaluated on other episodes ({r['eval_episodes']} with seed "
                                f"{r['eval_seed']}) than the sweep's")
     tables.write_summary_csv(plan.out / SUMMARY_CSV, rows)
-    tables.atomic_write_text(plan.out / SUMMARY_MD, tables.build_markdown(rows, config))
+    run_io.atomic_write_text(plan.out / SUMMARY_MD, tables.build_markdown(rows, config))
     return rows
 
 

@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 from experiments import paper_results as paper
+from op3mjx.run_io import atomic_write_text
 
 BASELINE_ALGO = "default_gait"  # summary.csv's algo for the untrained default gait (action 0)
 BASELINE_PREPROCESS = "none"
@@ -68,22 +69,6 @@ def summary_csv_text(rows: Iterable[Mapping[str, Any]]) -> str:
     for row in rows:
         w.writerow({k: _cell(row.get(k)) for k in SUMMARY_COLUMNS})
     return buf.getvalue()
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """tmp file in the same folder + fsync + os.replace: a kill leaves the old file or the new one."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.{os.getpid()}")
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def write_summary_csv(path: str | os.PathLike, rows: Iterable[Mapping[str, Any]]) -> None:

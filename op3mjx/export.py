@@ -36,18 +36,16 @@ import datetime
 import hashlib
 import json
 import math
-import os
 import re
 import subprocess
 import sys
-import tempfile
 from importlib import metadata
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from op3mjx import deploy, gait, preprocess, scenarios, scene
+from op3mjx import deploy, gait, preprocess, run_io, scenarios, scene
 from op3mjx.env import WINDOW, EnvConfig, RewardConfig, observation_size
 from op3mjx.randomize import RandomizationConfig
 
@@ -411,7 +409,7 @@ def export_policy(params, env_config: EnvConfig, out_dir: str | Path, hidden_siz
         onnx_path.unlink()
     if onnx:
         spec["onnx"] = _write_onnx(onnx_path, layers, normalizer, activation, action_size)
-    _write_json_atomic(out / deploy.POLICY_FILE, spec)
+    run_io.write_json(out / deploy.POLICY_FILE, spec)
     return out
 
 
@@ -534,16 +532,8 @@ def export_run(run_dir: str | Path, out_dir: str | Path, onnx: bool = True, chec
         spec = json.loads(spec_path.read_text())
         spec["provenance"]["reload_check"] = {"file": check_path.name, "observations": int(len(obs)),
                                               "max_abs_action_diff": diff}
-        _write_json_atomic(spec_path, spec)
+        run_io.write_json(spec_path, spec)
     return out
-
-
-def _write_json_atomic(path: Path, obj) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".policy.", suffix=".json")
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        json.dump(obj, f, indent=2)
-        f.write("\n")
-    os.replace(tmp, path)
 
 
 def main(argv: list[str] | None = None) -> int:
