@@ -430,8 +430,8 @@ def run_cell(cell: Cell, out: Path, progress: bool) -> dict:
                                   seed=cfg.eval_seed, record_episodes=1)
         _write_records(rec_json.with_suffix(".npz"), result)
         run_io.write_json(rec_json, {"cell": cell.name, "algo": cell.algo, "preprocess": cell.preprocess,
-                               "seed": cell.seed, "eval": result.summary(), "eval_episodes": cfg.eval_episodes,
-                               "eval_seed": cfg.eval_seed, "eval_time_s": time.time() - t1})
+                                     "seed": cell.seed, "eval": result.summary(), "eval_episodes": cfg.eval_episodes,
+                                     "eval_seed": cfg.eval_seed, "eval_time_s": time.time() - t1})
         status += " + records"
     return {"cell": cell.name, "status": status, "seconds": time.time() - t0}
 
