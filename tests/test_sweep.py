@@ -267,21 +267,23 @@ def killed_and_resumed(tmp_path_factory):
         proc = subprocess.Popen(_sweep_cmd(out), cwd=REPO, env=_env(), stdout=f, stderr=subprocess.STDOUT)
         first = None
         interrupted = None
-        deadline = time.time() + 540
-        while time.time() < deadline and proc.poll() is None:
-            done = [c for c in E2E_CELLS if (out / "cells" / c / "summary.json").is_file()
-                    and (c not in RECORD_CELLS or (out / "records" / f"{c}.json").is_file())]
-            if done and first is None:
-                first, t_first = done[0], time.time()
-            if first is not None:
-                mid = [c for c in E2E_CELLS if c not in done and _has_checkpoint(out / "cells" / c)
-                       and not (out / "cells" / c / "summary.json").is_file()]
-                if mid or time.time() - t_first > 60:
-                    interrupted = mid[0] if mid else None
-                    proc.send_signal(signal.SIGKILL)
-                    break
-            time.sleep(0.2)
-        proc.wait(timeout=60)
+        deadline = time.time() + 1800  # two cells' compiles, sharing 2 cores with the suite's other worker
+        try:
+            while time.time() < deadline and proc.poll() is None:
+                done = [c for c in E2E_CELLS if (out / "cells" / c / "summary.json").is_file()
+                        and (c not in RECORD_CELLS or (out / "records" / f"{c}.json").is_file())]
+                if done and first is None:
+                    first, t_first = done[0], time.time()
+                if first is not None:
+                    mid = [c for c in E2E_CELLS if c not in done and _has_checkpoint(out / "cells" / c)
+                           and not (out / "cells" / c / "summary.json").is_file()]
+                    if mid or time.time() - t_first > 60:
+                        interrupted = mid[0] if mid else None
+                        break
+                time.sleep(0.2)
+        finally:  # also when the test fails: no sweep left running
+            proc.send_signal(signal.SIGKILL)
+            proc.wait(timeout=60)
     assert first is not None, log1.read_text()[-4000:]
     assert proc.returncode == -signal.SIGKILL, log1.read_text()[-4000:]
     time.sleep(2.0)  # the workers notice their parent is gone and exit (within 0.5 s)
@@ -301,7 +303,7 @@ def killed_and_resumed(tmp_path_factory):
              if (out / "cells" / c / "summary.json").is_file()}
     metrics_before = (out / "cells" / first / "metrics.csv").read_text()
     t1 = time.time()
-    run2 = subprocess.run(_sweep_cmd(out), cwd=REPO, env=_env(), capture_output=True, text=True, timeout=540)
+    run2 = subprocess.run(_sweep_cmd(out), cwd=REPO, env=_env(), capture_output=True, text=True, timeout=1200)
     resumed_time = time.time() - t1
     assert run2.returncode == 0, run2.stdout[-4000:] + run2.stderr[-4000:]
     return dict(out=out, first=first, interrupted=interrupted, stamp=stamp, run2=run2, first_summary=first_summary,
