@@ -4,8 +4,8 @@ rerun to completion (finished cell skipped, interrupted cell resumed from its ch
 (everything skipped, nothing rewritten).
 
 The end-to-end part costs MJX compiles (tens of seconds each on 2 cores: env reset, training chunk and
-evaluation per distinct cell), so it runs ONE sweep of two cells (ppo x raw, wavelet, 1 seed), both at
-once, and shares the suite's persistent compile cache.
+evaluation per distinct cell), so it runs ONE 2 x 2 sweep (ppo, a2c x raw, wavelet, 1 seed) with two cells at
+a time, and shares the suite's persistent compile cache.
 """
 
 from __future__ import annotations
@@ -235,11 +235,9 @@ def test_seeds_parsing_and_cell_validation(capsys):
 
 # ------------------------------------------------------------------------------------ end to end ---
 
-# two cells (the multi-algorithm tables are covered by test_table_writer_puts_numbers_in_the_right_cells): each
-# cell compiles its own MJX programs, the dominant cost on 2 CPU cores
-E2E_ARGS = ["--preset", "smoke", "--algos", "ppo", "--preprocess", "raw,wavelet", "--seeds", "0", "--jobs", "2"]
-E2E_CELLS = ("ppo_raw_s0", "ppo_wavelet_s0")
-RECORD_CELLS = E2E_CELLS  # smoke: figure records for PPO, one per preprocessing
+E2E_ARGS = ["--preset", "smoke", "--algos", "ppo,a2c", "--preprocess", "raw,wavelet", "--seeds", "0", "--jobs", "2"]
+E2E_CELLS = ("ppo_raw_s0", "ppo_wavelet_s0", "a2c_raw_s0", "a2c_wavelet_s0")
+RECORD_CELLS = ("ppo_raw_s0", "ppo_wavelet_s0")  # smoke: figure records for PPO, one per preprocessing
 
 
 def _sweep_cmd(out):
@@ -267,7 +265,7 @@ def killed_and_resumed(tmp_path_factory):
         proc = subprocess.Popen(_sweep_cmd(out), cwd=REPO, env=_env(), stdout=f, stderr=subprocess.STDOUT)
         first = None
         interrupted = None
-        deadline = time.time() + 1800  # two cells' compiles, sharing 2 cores with the suite's other worker
+        deadline = time.time() + 1800  # a cell's compiles take 8-11 min on 2 cores when another process shares them
         try:
             while time.time() < deadline and proc.poll() is None:
                 done = [c for c in E2E_CELLS if (out / "cells" / c / "summary.json").is_file()
@@ -315,7 +313,7 @@ def test_killed_sweep_resumes_without_retraining_finished_cells(killed_and_resum
     r = killed_and_resumed
     log = r["run2"].stdout
     first = r["first"]
-    assert re.search(rf"cell \d/2 {first.split('_')[0]}/{first.split('_')[1]} seed 0: skipped \(finished", log), log
+    assert re.search(rf"cell \d/4 {first.split('_')[0]}/{first.split('_')[1]} seed 0: skipped \(finished", log), log
     assert r["first_summary"].stat().st_mtime_ns == r["stamp"][first]  # not retrained, not rewritten
     assert (r["out"] / "cells" / first / "metrics.csv").read_text() == r["metrics_before"]
     if r["records_stamp"] is not None:  # its figure records were not redone either
@@ -333,7 +331,7 @@ def test_sweep_writes_every_output(killed_and_resumed):
     out = killed_and_resumed["out"]
     rows = tables.read_summary_csv(out / "summary.csv")
     assert [(r["algo"], r["preprocess"]) for r in rows] == [
-        ("default_gait", "none"), ("ppo", "raw"), ("ppo", "wavelet")]
+        ("default_gait", "none"), ("ppo", "raw"), ("ppo", "wavelet"), ("a2c", "raw"), ("a2c", "wavelet")]
     for r in rows:
         assert r["eval_episodes"] == 2 and r["eval_seed"] == sweep.EVAL_SEED  # the same held episodes
         for k in (*tables.ACC_COLUMNS, "success_rate", "mean_return", "mean_distance_m"):
@@ -344,12 +342,11 @@ def test_sweep_writes_every_output(killed_and_resumed):
         assert r["acc_std_z"] == pytest.approx(summary["eval"]["acc_std_z"])
         assert r["training_time_s"] > 0 and r["env_steps"] >= 32
     md = (out / "summary.md").read_text()
-    assert "## Table 3 (ours). PPO" in md and "## Claims of section 4.1" in md
-    assert not [line for line in md.splitlines() if line.startswith("## ") and "A2C" in line]
+    assert "## Table 3 (ours). PPO" in md and "## Table 5 (ours). A2C" in md and "## Claims of section 4.1" in md
     assert "0.831738" in md and "NOT the paper-scale result" in md
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["format"] == sweep.FORMAT and cfg["preset"] == "smoke"
-    assert cfg["grid"] == {"algos": ["ppo"], "preprocess": ["raw", "wavelet"], "seeds": [0]}
+    assert cfg["grid"] == {"algos": ["ppo", "a2c"], "preprocess": ["raw", "wavelet"], "seeds": [0]}
     assert {"jax", "mujoco", "brax"} <= set(cfg["versions"]) and cfg["device"]["platform"] == "cpu"
     assert len(cfg["sessions"]) >= 2 and "experiments.sweep" in cfg["command"]
     figs = {p.name for p in (out / "figures").glob("*.png")}
@@ -373,7 +370,7 @@ def test_rerun_of_a_finished_sweep_skips_everything(killed_and_resumed):
     run = subprocess.run(_sweep_cmd(out), cwd=REPO, env=_env(), capture_output=True, text=True, timeout=300)
     elapsed = time.time() - t0
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
-    assert run.stdout.count("skipped (finished") == 2, run.stdout
+    assert run.stdout.count("skipped (finished") == 4, run.stdout
     assert "baseline (default gait): skipped" in run.stdout
     assert {c: (out / "cells" / c / "summary.json").stat().st_mtime_ns for c in E2E_CELLS} == stamps
     assert (out / "records" / "ppo_raw_s0.npz").stat().st_mtime_ns == rec
