@@ -1,8 +1,8 @@
 """Test-suite settings: fast XLA compiles on CPU and a compilation cache shared by all tests.
 
 MJX programs take tens of seconds to compile on 2 CPU cores; the suite trades some run time for
-compile time (LLVM optimisation level 0) and reuses identical programs across tests through JAX's
-persistent cache. Both are set before jax is first imported.
+compile time (LLVM optimisation level 0, XLA's older CPU fusion emitters) and reuses identical programs
+across tests through JAX's persistent cache. Both are set before jax is first imported.
 """
 
 import os
@@ -10,8 +10,14 @@ import tempfile
 
 import pytest
 
-if "--xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+_FAST_CPU_COMPILE = {  # halves an MJX env-step compile on CPU (30 s -> 16 s, 2 cores), same numbers
+    "--xla_backend_optimization_level": "0",
+    "--xla_cpu_use_fusion_emitters": "false",
+}
+if os.environ.get("OP3MJX_GPU_TESTS") != "1":  # the GPU image's XLA may not know the CPU flags
+    for _flag, _value in _FAST_CPU_COMPILE.items():
+        if _flag not in os.environ.get("XLA_FLAGS", ""):
+            os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_flag}={_value}".strip()
 
 import jax  # noqa: E402
 
