@@ -7,22 +7,24 @@ import pytest
 from brax.envs.wrappers import training as brax_training
 
 from op3mjx import gait, preprocess, rollout, scene
-from op3mjx.env import WINDOW, EnvConfig, OP3Env, make_env
+from op3mjx.env import WINDOW, EnvConfig, make_env
 
 N = 3  # envs in the batched tests
 
 
-@pytest.mark.parametrize("terrain", list(scene.TERRAIN_PRESETS))
-@pytest.mark.parametrize("prep", preprocess.PREPROCESSINGS)
+@pytest.mark.parametrize("terrain, prep", [(t, "raw") for t in scene.TERRAIN_PRESETS]
+                         + [("paper_x4", p) for p in preprocess.PREPROCESSINGS if p != "raw"])
 def test_shapes_for_every_preprocessing_and_terrain(terrain, prep):
+    """Shapes of one env's reset and step, every terrain (the model) and every preprocessing (the observation;
+    the two are independent). Traced, not compiled, and un-batched: vmap triples the trace time, and the
+    batched tests below run vmapped envs."""
     env = make_env(terrain, prep)
-    keys = jax.random.split(jax.random.PRNGKey(0), N)
-    state = jax.eval_shape(jax.vmap(env.reset), keys)
-    nxt = jax.eval_shape(jax.vmap(env.step), state, jax.ShapeDtypeStruct((N, env.action_size), jnp.float32))
+    state = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+    nxt = jax.eval_shape(env.step, state, jax.ShapeDtypeStruct((env.action_size,), jnp.float32))
     assert env.observation_size == preprocess.make_preprocessor(prep).output_size + 7
-    assert state.obs.shape == nxt.obs.shape == (N, env.observation_size)
-    assert nxt.reward.shape == nxt.done.shape == (N,)
-    assert nxt.info["acc_window"].shape == (N, WINDOW, 3)
+    assert state.obs.shape == nxt.obs.shape == (env.observation_size,)
+    assert nxt.reward.shape == nxt.done.shape == ()
+    assert nxt.info["acc_window"].shape == (WINDOW, 3)
 
 
 def test_bad_config_names_the_choices():
