@@ -38,7 +38,6 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 from brax.envs.base import Env, State
 from mujoco import mjx
@@ -339,7 +338,7 @@ class OP3Env(Env):
         window = jnp.where(nonfinite, 0.0, window)
 
         x, y, z = data.qpos[0], data.qpos[1], data.qpos[2]
-        qw, qx, qy = data.qpos[3], data.qpos[4], data.qpos[5]
+        qx, qy = data.qpos[4], data.qpos[5]
         cos_tilt = 1.0 - 2.0 * (qx * qx + qy * qy)
         height = z - self.ground_height(x, data.qpos)
         fell = (height < cfg.fall_height) | (cos_tilt < jnp.cos(jnp.deg2rad(cfg.fall_tilt_deg)))

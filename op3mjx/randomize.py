@@ -26,7 +26,6 @@ import functools
 from typing import Callable
 
 import jax
-import jax.numpy as jnp
 import mujoco
 import numpy as np
 

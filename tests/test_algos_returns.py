@@ -91,7 +91,6 @@ def test_nstep_returns_match_loop_and_gae_lambda_one():
 def test_truncation_bootstraps_and_termination_does_not():
     # One env, T=2. Step 0 ends the episode; step 1 is a new episode.
     r = jnp.array([[1.0], [0.0]])
-    v = jnp.zeros((2, 1))
     nv = jnp.array([[10.0], [0.0]])  # V(final obs of step 0) = 10
     gamma = 0.5
     none = jnp.zeros((2, 1))

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from brax.envs.wrappers import training as brax_wrappers
 
-from op3mjx import randomize, scene, train
+from op3mjx import randomize, train
 from op3mjx.algos import loop
 from op3mjx.env import EnvConfig, OP3Env
 from op3mjx.randomize import RandomizationConfig
