@@ -184,17 +184,22 @@ def _gpu_plugin_installed() -> bool:
     return any(importlib.util.find_spec(m) is not None for m in ("jax_cuda12_plugin", "jax_cuda13_plugin"))
 
 
+# XLA flags for CPU-only runs, which are compile bound at small sizes: LLVM optimisation level 0 and XLA's
+# older CPU fusion emitters. Together they halve an MJX env-step compile (paper terrain, 4 envs, 2 cores:
+# 30 s -> 16 s, bit-identical results); level 0 runs slower (a gait step of 4 envs 1.6 s instead of 0.35 s).
+CPU_COMPILE_FLAGS = (("--xla_backend_optimization_level", "0"), ("--xla_cpu_use_fusion_emitters", "false"))
+
+
 def configure_jax_environment(cache_dir: str | None) -> dict:
     """Sets, before jax is imported, the XLA flags and compile cache that every cell process inherits.
 
-    Without a GPU: LLVM optimisation level 0 (MJX programs compile ~20% faster; tiny CPU runs are compile
-    bound) unless XLA_FLAGS already sets it. Always (unless cache_dir is 'none'): JAX's persistent
-    compilation cache, so a rerun or a resumed cell does not compile again, and cells with the same env
-    share identical programs (the env reset)."""
+    Without a GPU: CPU_COMPILE_FLAGS, each unless XLA_FLAGS already sets it. Always (unless cache_dir is
+    'none'): JAX's persistent compilation cache, so a rerun or a resumed cell does not compile again, and
+    cells with the same env share identical programs (the env reset)."""
     cpu_only = os.environ.get("JAX_PLATFORMS", "").strip().lower() == "cpu" or not _gpu_plugin_installed()
-    flags = os.environ.get("XLA_FLAGS", "")
-    if cpu_only and "--xla_backend_optimization_level" not in flags:
-        os.environ["XLA_FLAGS"] = (flags + " --xla_backend_optimization_level=0").strip()
+    for flag, value in CPU_COMPILE_FLAGS if cpu_only else ():
+        if flag not in os.environ.get("XLA_FLAGS", ""):
+            os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flag}={value}".strip()
     if cache_dir and cache_dir.lower() != "none":
         os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.abspath(os.path.expanduser(cache_dir)))
         os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1.0")

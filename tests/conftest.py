@@ -1,8 +1,9 @@
 """Test-suite settings: fast XLA compiles on CPU and a compilation cache shared by all tests.
 
 MJX programs take tens of seconds to compile on 2 CPU cores; the suite trades some run time for
-compile time (LLVM optimisation level 0, XLA's older CPU fusion emitters) and reuses identical programs
-across tests through JAX's persistent cache. Both are set before jax is first imported.
+compile time (`experiments.sweep.CPU_COMPILE_FLAGS`: LLVM optimisation level 0, XLA's older CPU fusion
+emitters) and reuses identical programs across tests through JAX's persistent cache. Both are set before
+jax is first imported.
 """
 
 import os
@@ -10,19 +11,14 @@ import tempfile
 
 import pytest
 
-_FAST_CPU_COMPILE = {  # halves an MJX env-step compile on CPU (30 s -> 16 s, 2 cores), same numbers
-    "--xla_backend_optimization_level": "0",
-    "--xla_cpu_use_fusion_emitters": "false",
-}
-if os.environ.get("OP3MJX_GPU_TESTS") != "1":  # the GPU image's XLA may not know the CPU flags
-    for _flag, _value in _FAST_CPU_COMPILE.items():
-        if _flag not in os.environ.get("XLA_FLAGS", ""):
-            os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_flag}={_value}".strip()
+from experiments.sweep import configure_jax_environment  # imports no jax
+
+_CACHE = os.environ.get("OP3MJX_TEST_JAX_CACHE", os.path.join(tempfile.gettempdir(), "op3mjx_test_jax_cache"))
+configure_jax_environment(_CACHE)  # the sweep's CPU compile flags, also for the subprocesses tests start
 
 import jax  # noqa: E402
 
-jax.config.update("jax_compilation_cache_dir", os.environ.get(
-    "OP3MJX_TEST_JAX_CACHE", os.path.join(tempfile.gettempdir(), "op3mjx_test_jax_cache")))
+jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
