@@ -17,10 +17,10 @@ Presets (`PRESETS`; --terrain/--timesteps/--num-envs/--seeds/--eval-episodes/--e
   cpu    the default without a GPU: the whole grid, 1 seed, on the paper staircase; 8 envs, 2 updates of
          32 env steps per cell, 4 eval episodes of 24 gait steps (the default gait needs ~20 to finish).
          Sized for ~15 minutes on 2 idle CPU cores: MJX compiles dominate (measured on 2 cores, one process,
-         XLA opt level 0: ~30-40 s per env-reset / training-chunk / evaluation compile, ~3.5 min for a cell
-         with figure records, ~2 min for one without, ~1 min for the baseline), so two cells run at a
-         time. A SMALL-SCALE run: its numbers are not the paper-scale result, and it says so on screen and
-         in summary.md.
+         before CPU_COMPILE_FLAGS had the older fusion emitters, which halve an env-step compile: ~30-40 s
+         per env-reset / training-chunk / evaluation compile, ~2 min a cell, ~1 min for the baseline; a
+         cell's figure records come from its final evaluation), so two cells run at a time. A SMALL-SCALE
+         run: its numbers are not the paper-scale result, and it says so on screen and in summary.md.
   paper  the default on a GPU: 8192 envs, 6M env steps per cell, 3 seeds, 128 eval episodes of 50 gait
          steps, terrain paper_x4 (the study's staircase at 4x height: our default gait crosses the printed
          heights unaided, but falls on paper_x4, as the study's robot did before training, Figure 15).
@@ -377,20 +377,6 @@ def to_argv(plan: Plan) -> list[str]:
 
 # -------------------------------------------------------------------------------------------- jobs ---
 
-def _write_records(path: Path, result) -> None:
-    """Episode 0's per-step records -> npz (atomic): acc (T, 128, 3) m/s^2, gait (T, 6) SI (the six policy
-    parameters in force during each gait step), x (T,) m, active (T,) 1 while the episode runs, and the
-    episode's outcome (episode_return, success, fell, length in gait steps, acc_std (3,))."""
-    import io
-    import numpy as np
-    rec = result.records
-    buf = io.BytesIO()
-    np.savez(buf, acc=rec["acc"][:, 0], gait=rec["gait"][:, 0], x=rec["x"][:, 0], active=rec["active"][:, 0],
-             episode_return=result.returns[0], success=result.success[0], fell=result.fell[0],
-             length=result.length[0], acc_std=result.acc_std[0])
-    run_io.atomic_write_bytes(path, buf.getvalue())
-
-
 def record_done(path_json: Path) -> bool:
     return path_json.is_file() and path_json.with_suffix(".npz").is_file()
 
@@ -404,7 +390,7 @@ def run_baseline(out: Path, env_config, eval_episodes: int, eval_seed: int) -> d
     result = rollout.evaluate(env, rollout.zero_policy, num_episodes=eval_episodes, seed=eval_seed,
                               record_episodes=1)
     rec = out / RECORDS_DIR / f"{BASELINE_RECORD}.npz"
-    _write_records(rec, result)
+    run_io.atomic_write_bytes(rec, result.episode_record_npz())
     summary = {"policy": "default gait (action 0)", "eval": result.summary(), "eval_episodes": eval_episodes,
                "eval_seed": eval_seed, "env_config": env_config, "eval_time_s": time.time() - t0,
                "records": str(rec.relative_to(out))}
@@ -427,15 +413,21 @@ def run_cell(cell: Cell, out: Path, progress: bool) -> dict:
         train.run(cfg, progress=progress)
     rec_json = out / RECORDS_DIR / f"{cell.name}.json"
     if cell.record and not record_done(rec_json):
-        from op3mjx import env as env_lib
-        from op3mjx import rollout
         t1 = time.time()
-        policy, env_config = train.load_policy(run_dir)
-        result = rollout.evaluate(env_lib.OP3Env(env_config), policy, num_episodes=cfg.eval_episodes,
-                                  seed=cfg.eval_seed, record_episodes=1)
-        _write_records(rec_json.with_suffix(".npz"), result)
+        summary = read_cell_summary(run_dir)
+        if (run_dir / train.EVAL_RECORD_FILE).is_file():  # the final evaluation recorded episode 0
+            run_io.atomic_write_bytes(rec_json.with_suffix(".npz"), (run_dir / train.EVAL_RECORD_FILE).read_bytes())
+            eval_summary = summary["eval"]
+        else:  # a run dir from before train.run kept its record: evaluate again, with the record
+            from op3mjx import env as env_lib
+            from op3mjx import rollout
+            policy, env_config = train.load_policy(run_dir)
+            result = rollout.evaluate(env_lib.OP3Env(env_config), policy, num_episodes=cfg.eval_episodes,
+                                      seed=cfg.eval_seed, record_episodes=1)
+            run_io.atomic_write_bytes(rec_json.with_suffix(".npz"), result.episode_record_npz())
+            eval_summary = result.summary()
         run_io.write_json(rec_json, {"cell": cell.name, "algo": cell.algo, "preprocess": cell.preprocess,
-                                     "seed": cell.seed, "eval": result.summary(), "eval_episodes": cfg.eval_episodes,
+                                     "seed": cell.seed, "eval": eval_summary, "eval_episodes": cfg.eval_episodes,
                                      "eval_seed": cfg.eval_seed, "eval_time_s": time.time() - t1})
         status += " + records"
     return {"cell": cell.name, "status": status, "seconds": time.time() - t0}

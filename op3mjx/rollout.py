@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import io
 from typing import Any, Callable
 
 import jax
@@ -59,6 +60,20 @@ class EvalResult:
         out.update({f"reward_{k}": float(v.mean()) for k, v in self.terms.items()})
         out.update({f"mean_{k}": float(v.mean()) for k, v in self.extra.items()})
         return out
+
+    def episode_record_npz(self, episode: int = 0) -> bytes:
+        """One recorded episode as npz bytes: acc (T, 128, 3) m/s^2, gait (T, 6) SI (the six policy parameters
+        in force during each gait step), x (T,) m, active (T,) 1 while the episode runs, and its outcome
+        (episode_return, success, fell, length in gait steps, acc_std (3,)). Needs record_episodes > episode."""
+        if self.records is None or episode >= self.records["acc"].shape[1]:
+            raise ValueError(f"episode {episode} was not recorded (evaluate with record_episodes > {episode})")
+        rec = self.records
+        buf = io.BytesIO()
+        np.savez(buf, acc=rec["acc"][:, episode], gait=rec["gait"][:, episode], x=rec["x"][:, episode],
+                 active=rec["active"][:, episode], episode_return=self.returns[episode],
+                 success=self.success[episode], fell=self.fell[episode], length=self.length[episode],
+                 acc_std=self.acc_std[episode])
+        return buf.getvalue()
 
 
 def _first(out):

@@ -43,6 +43,7 @@ Run directory (`out_dir`)::
     policy.json        what load_policy needs to rebuild the networks (obs/action size, network config,
                        env config)
     policy_check.npz   observations and the trained policy's deterministic actions on them (reload check)
+    eval_record.npz    the final evaluation's episode 0, step by step (`EvalResult.episode_record_npz`)
     summary.json       written last, only when the run completed: timings, throughput, final eval
 
 Every JSON/CSV/params file is written atomically (tmp + os.replace). Units: one env step = one gait step =
@@ -89,6 +90,7 @@ MAX_CHECKPOINTS = 3
 CONFIG_FILE, METRICS_FILE, SUMMARY_FILE = "config.json", "metrics.csv", "summary.json"
 PREVIOUS_SUMMARY_FILE = "summary.previous.json"  # the summary of a complete run that --resume extends
 PARAMS_FILE, POLICY_FILE, POLICY_CHECK_FILE, TB_DIR = "params.msgpack", "policy.json", "policy_check.npz", "tb"
+EVAL_RECORD_FILE = "eval_record.npz"
 ENV_FLAG_FIELDS = {"terrain": "--terrain", "preprocess": "--preprocess", "episode_steps": "--episode-steps"}
 
 ACTIVATIONS = ("swish", "relu", "tanh", "elu", "gelu", "silu")
@@ -1147,9 +1149,11 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
 
     # final deterministic evaluation on held episodes
     t_eval = time.time()
-    result = rollout.evaluate(environment, policy, num_episodes=cfg.eval_episodes, seed=cfg.eval_seed)
+    result = rollout.evaluate(environment, policy, num_episodes=cfg.eval_episodes, seed=cfg.eval_seed,
+                              record_episodes=1)
     eval_summary = result.summary()
     eval_time = time.time() - t_eval
+    run_io.atomic_write_bytes(out / EVAL_RECORD_FILE, result.episode_record_npz())
 
     trained = env_steps - state.start_env_steps
     timings = reporter.timings()
@@ -1213,7 +1217,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m op3mjx.train", formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Train one RL algorithm on the OP3 gait-adjustment env, evaluate it, write a run dir.",
         epilog="Run dir: config.json, metrics.csv, tb/, checkpoints/, params.msgpack, policy.json, "
-               "policy_check.npz, summary.json (last, only when complete). Exit code 2: bad input, out-dir "
+               "policy_check.npz, eval_record.npz, summary.json (last, only when complete). Exit code 2: bad input, out-dir "
                "conflict, corrupt or mismatched checkpoint.")
     p.add_argument("--algo", default="ppo", choices=tuple(ALGORITHMS), help="algorithm (default ppo)")
     p.add_argument("--preprocess", default="wavelet", choices=preprocess_lib.PREPROCESSINGS,

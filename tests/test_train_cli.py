@@ -37,7 +37,8 @@ EPISODE_STEPS = 5
 TINY = ["--algo", "ppo", "--preprocess", "raw", "--terrain", "flat", "--num-envs", str(NUM_ENVS),
         "--timesteps", str(TIMESTEPS), "--seed", "0", "--episode-steps", str(EPISODE_STEPS), "--eval-episodes", "2",
         "--set", f"unroll_length={UNROLL}", "--set", "net.value_hidden_layer_sizes=32,32"]
-RUN_FILES = ("config.json", "metrics.csv", "summary.json", "params.msgpack", "policy.json", "policy_check.npz")
+RUN_FILES = ("config.json", "metrics.csv", "summary.json", "params.msgpack", "policy.json", "policy_check.npz",
+             "eval_record.npz")
 SUMMARY_KEYS = {"env_steps", "physics_steps", "requested_timesteps", "updates", "training_time_s", "env_steps_per_s",
                 "physics_steps_per_s", "env_steps_per_s_steady", "physics_steps_per_s_steady", "compile_time_s",
                 "time_to_first_progress_s", "eval", "eval_episodes", "eval_seed", "device", "sessions",
@@ -107,6 +108,12 @@ def test_tiny_run_writes_the_run_dir(tiny_run):
     assert all(math.isfinite(ev[k]) for k in ("mean_return", "mean_distance_m", "acc_std_avg"))
     assert 0 <= ev["success_rate"] <= 1 and 1 <= ev["mean_length_steps"] <= EPISODE_STEPS
     assert summary["device"]["platform"] == "cpu"
+    with np.load(out / train.EVAL_RECORD_FILE) as rec:  # the final evaluation's episode 0, step by step
+        length = int(rec["length"])
+        assert rec["acc"].shape == (EPISODE_STEPS, 128, 3) and rec["gait"].shape == (EPISODE_STEPS, 6)
+        assert rec["active"][:length].all() and not rec["active"][length:].any()
+        assert 1 <= length <= EPISODE_STEPS and rec["acc_std"].shape == (3,)
+        assert np.isfinite(rec["acc"]).all() and np.abs(rec["acc"][:length]).max() > 1.0  # gravity at least
 
     rows = run_io.read_csv(out / "metrics.csv")
     assert list(rows[0]) == list(train.METRIC_COLUMNS)
