@@ -147,7 +147,8 @@ def test_gait_step_observation_is_the_episode_clock(flat_env, batched):
     action = jnp.full((2, 6), 0.3)
     clock = [np.asarray(state.obs[:, -1])]
     for _ in range(4):
-        np.testing.assert_allclose(np.asarray(state.obs[:, :-1]), np.asarray(plain.obs), atol=1e-6)
+        # two programs (with and without the clock) round differently; contacts amplify it to ~1e-5 in 4 steps
+        np.testing.assert_allclose(np.asarray(state.obs[:, :-1]), np.asarray(plain.obs), atol=1e-4)
         state, plain = step(state, action), plain_step(plain, action)
         clock.append(np.asarray(state.obs[:, -1]))
     np.testing.assert_allclose(np.stack(clock), np.repeat([[-1.0], [-0.5], [0.0], [0.5], [1.0]], 2, axis=1))
