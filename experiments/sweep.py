@@ -414,10 +414,9 @@ def run_cell(cell: Cell, out: Path, progress: bool) -> dict:
     rec_json = out / RECORDS_DIR / f"{cell.name}.json"
     if cell.record and not record_done(rec_json):
         t1 = time.time()
-        summary = read_cell_summary(run_dir)
         if (run_dir / train.EVAL_RECORD_FILE).is_file():  # the final evaluation recorded episode 0
             run_io.atomic_write_bytes(rec_json.with_suffix(".npz"), (run_dir / train.EVAL_RECORD_FILE).read_bytes())
-            eval_summary = summary["eval"]
+            eval_summary = read_cell_summary(run_dir)["eval"]
         else:  # a run dir from before train.run kept its record: evaluate again, with the record
             from op3mjx import env as env_lib
             from op3mjx import rollout

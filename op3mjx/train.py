@@ -1217,8 +1217,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m op3mjx.train", formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Train one RL algorithm on the OP3 gait-adjustment env, evaluate it, write a run dir.",
         epilog="Run dir: config.json, metrics.csv, tb/, checkpoints/, params.msgpack, policy.json, "
-               "policy_check.npz, eval_record.npz, summary.json (last, only when complete). Exit code 2: bad input, out-dir "
-               "conflict, corrupt or mismatched checkpoint.")
+               "policy_check.npz, eval_record.npz, summary.json (last, only when complete). Exit code 2: bad "
+               "input, out-dir conflict, corrupt or mismatched checkpoint.")
     p.add_argument("--algo", default="ppo", choices=tuple(ALGORITHMS), help="algorithm (default ppo)")
     p.add_argument("--preprocess", default="wavelet", choices=preprocess_lib.PREPROCESSINGS,
                    help="accelerometer-window preprocessing (default wavelet)")
