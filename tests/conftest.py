@@ -22,8 +22,23 @@ jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
+# modules by their single-process CPU time, longest first (session-8 cold run: 15, 15, 12, 12, 5, 3 min);
+# the workers take modules in this order, so the long ones start at once and the short ones fill the end
+_LONGEST_MODULES_FIRST = ("test_sweep.py", "test_env.py", "test_train_cli.py", "test_benchmarks.py",
+                          "test_scenarios.py", "test_robustness.py")
+
+
+def pytest_xdist_auto_num_workers(config):
+    """`-n auto`: one worker per core, at most 4; one for GPU tests (each process would claim the card)."""
+    if os.environ.get("OP3MJX_GPU_TESTS") == "1":
+        return 1
+    return max(1, min(4, len(os.sched_getaffinity(0))))
+
+
 def pytest_collection_modifyitems(config, items):
-    """GPU-scale tests run only with OP3MJX_GPU_TESTS=1 (CI has no GPU)."""
+    """Longest modules first (see above); GPU-scale tests run only with OP3MJX_GPU_TESTS=1 (CI has no GPU)."""
+    rank = {name: i for i, name in enumerate(_LONGEST_MODULES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: order within a module kept
     if os.environ.get("OP3MJX_GPU_TESTS") == "1":
         return
     skip = pytest.mark.skip(reason="GPU-scale test: set OP3MJX_GPU_TESTS=1 on a GPU machine")
