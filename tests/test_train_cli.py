@@ -368,8 +368,6 @@ def test_corrupt_checkpoint_state_is_a_clear_error(tiny_run, tmp_path, capsys):
         if f.is_file() and f.name not in ("_METADATA", "commit_success.txt"):
             with open(f, "r+b") as fh:
                 fh.truncate(3)
-    rc, err = _main(TINY + ["--out", bad, "--resume", "--no-progress", "--timesteps", TIMESTEPS + PER_UPDATE],
-                    capsys) if False else (None, None)
     t0 = time.time()
     try:
         rc = train.main([str(a) for a in TINY + ["--out", bad, "--resume", "--no-progress", "--timesteps",
