@@ -34,6 +34,7 @@ Random draws use `info['rng']`, split once per step when the scenario or IMU noi
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -111,6 +112,23 @@ METRIC_NAMES = REWARD_TERMS + (
                 "distance", "success", "fell", "timeout", "nonfinite",
                 "acc_sum_x", "acc_sum_y", "acc_sum_z", "acc_sq_sum_x", "acc_sq_sum_y", "acc_sq_sum_z", "acc_count")
 IMPACT_METRIC = "ball_impulse"  # N s of normal contact impulse from balls on the robot (impact scenarios only)
+
+
+# MJX physics as module-level jitted functions of the model: every env on the same model (any episode
+# length, preprocessing or wrapper) then shares one trace of MJX, which costs seconds on a CPU (a second
+# env's vmapped step traces in 0.3 s instead of 4-6 s). XLA inlines the calls: the compiled env step has
+# the same ops as with the model closed over.
+mjx_forward = jax.jit(mjx.forward)
+
+
+@functools.partial(jax.jit, static_argnames="acc_adr")
+def step_and_sample(sys: mjx.Model, data: mjx.Data, ctrl: jax.Array, acc_adr: int) -> tuple[mjx.Data, jax.Array]:
+    """Steps MJX once per row of ctrl (T, nu); returns the final data and the accelerometer reading after
+    every step (T, 3), m/s^2; acc_adr: the accelerometer's address in sensordata."""
+    def physics_step(d, c):
+        d = mjx.step(sys, d.replace(ctrl=c))
+        return d, d.sensordata[acc_adr:acc_adr + 3]
+    return jax.lax.scan(physics_step, data, ctrl)
 
 
 class OP3Env(Env):
@@ -236,10 +254,7 @@ class OP3Env(Env):
 
         vibration: (freq, phase) of the platform signal; launch: `_plan_launch`'s launch tuple."""
         if vibration is None and launch is None:
-            def physics_step(d, c):
-                d = mjx.step(self.sys, d.replace(ctrl=c))
-                return d, d.sensordata[self._acc_adr:self._acc_adr + 3]
-            data, window = jax.lax.scan(physics_step, data, ctrl)
+            data, window = step_and_sample(self.sys, data, ctrl, self._acc_adr)
             return data, window, jnp.zeros(())
 
         def disturbed_step(d, xs):
@@ -296,7 +311,7 @@ class OP3Env(Env):
             extra.update(ball_age=jnp.full(cfg.count, cfg.flight_steps, jnp.int32), ball_next=jnp.zeros((), jnp.int32))
         if self._imu:
             extra["imu_bias"] = self.config.randomization.imu_bias_std * jax.random.normal(k_bias, (3,))
-        data, window, _ = self._simulate(mjx.forward(self.sys, data), gait.joint_targets(in_place, times), vibration)
+        data, window, _ = self._simulate(mjx_forward(self.sys, data), gait.joint_targets(in_place, times), vibration)
         phase = jnp.float32(gait.phase_marks(self.default_gait).p1)
         action = jnp.zeros(self.action_size)
         metrics = {name: jnp.zeros(()) for name in self.metric_names}

@@ -142,16 +142,16 @@ def test_gait_step_observation_is_the_episode_clock(flat_env, batched):
     assert clocked.observation_size == flat_env.observation_size + 1
     reset, step = jax.jit(jax.vmap(clocked.reset)), jax.jit(jax.vmap(clocked.step))
     plain_reset, plain_step = batched
-    keys = jax.random.split(jax.random.PRNGKey(11), 2)
+    keys = jax.random.split(jax.random.PRNGKey(11), N)  # N: the plain programs are the fixture's, compiled
     state, plain = reset(keys), plain_reset(keys)
-    action = jnp.full((2, 6), 0.3)
+    action = jnp.full((N, 6), 0.3)
     clock = [np.asarray(state.obs[:, -1])]
     for _ in range(4):
         # two programs (with and without the clock) round differently; contacts amplify it to ~1e-5 in 4 steps
         np.testing.assert_allclose(np.asarray(state.obs[:, :-1]), np.asarray(plain.obs), atol=1e-4)
         state, plain = step(state, action), plain_step(plain, action)
         clock.append(np.asarray(state.obs[:, -1]))
-    np.testing.assert_allclose(np.stack(clock), np.repeat([[-1.0], [-0.5], [0.0], [0.5], [1.0]], 2, axis=1))
+    np.testing.assert_allclose(np.stack(clock), np.repeat([[-1.0], [-0.5], [0.0], [0.5], [1.0]], N, axis=1))
     assert (np.asarray(state.done) == 1).all() and (np.asarray(state.metrics["timeout"]) == 1).all()
     with pytest.raises(ValueError, match="invalid EnvConfig"):
         EnvConfig(observe_gait_step="yes")
