@@ -32,6 +32,7 @@ import numpy as np  # noqa: E402
 
 from experiments import paper_results as paper  # noqa: E402
 from experiments import tables  # noqa: E402
+from op3mjx import run_io  # noqa: E402
 
 DT = 0.3 / 128  # s between accelerometer samples (one physics step)
 STEP_S = 0.3  # s per gait step (one RL step)
@@ -80,8 +81,8 @@ def _outcome(rec: Mapping[str, np.ndarray]) -> str:
 
 def _save(fig, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=120)
+    tmp = run_io.tmp_path_for(path)
+    fig.savefig(tmp, dpi=120, format="png")
     plt.close(fig)
     tmp.replace(path)
     return path

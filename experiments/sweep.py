@@ -734,20 +734,6 @@ def _banner(plan: Plan) -> str:
 LOCK_FILE = ".sweep.lock"
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    try:  # a zombie (killed, not yet reaped) is not running
-        state = Path(f"/proc/{pid}/status").read_text().split("State:")[1].split()[0]
-        return state not in ("Z", "X")
-    except (OSError, IndexError):
-        return True
-
-
 def acquire_lock(out: Path) -> Path:
     """OUT/.sweep.lock with our pid; a live sweep's lock is an error, a dead one's (killed) is taken over."""
     out.mkdir(parents=True, exist_ok=True)
@@ -760,7 +746,7 @@ def acquire_lock(out: Path) -> Path:
                 pid = int(path.read_text().strip() or "0")
             except (OSError, ValueError):
                 pid = 0
-            if pid and pid != os.getpid() and _pid_alive(pid):
+            if pid and pid != os.getpid() and run_io.pid_alive(pid):
                 raise SweepError(f"another sweep (pid {pid}) is running in {out}; wait for it or stop it "
                                  f"(a stale {path} of a dead process is taken over)") from None
             path.unlink(missing_ok=True)
@@ -809,6 +795,8 @@ def main(argv: list[str] | None = None) -> int:
     except SweepError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    for p in run_io.remove_stale_tmp_files(plan.out):  # a killed sweep's half-written files
+        _log(f"removed {p}, left by a killed writer")
     try:
         config = write_config(plan, argv, env_vars)
         from op3mjx import train

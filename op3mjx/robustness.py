@@ -328,8 +328,8 @@ def plot(report: dict, out_dir: Path) -> list[str]:
         axes[0].set_title(f"{title}: {report['episodes']} episodes each, {report['device']}, {report['backend']}")
         axes[-1].set_xticks(x, [r["case"] for r in rows], rotation=35, ha="right")
         fig.tight_layout()
-        tmp = out_dir / f".{fname}.tmp.png"
-        fig.savefig(tmp, dpi=110)
+        tmp = run_io.tmp_path_for(out_dir / fname)
+        fig.savefig(tmp, dpi=110, format="png")
         plt.close(fig)
         tmp.replace(out_dir / fname)
         names.append(fname)

@@ -13,17 +13,53 @@ import io
 import json
 import math
 import os
+import re
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
 
+_TMP_NAME = re.compile(r"^\..+\.tmp\.(\d+)$")
+
+
+def tmp_path_for(path: str | os.PathLike) -> Path:
+    """The temporary sibling `.NAME.tmp.PID` that an atomic write of `path` goes through."""
+    path = Path(path)
+    return path.with_name(f".{path.name}.tmp.{os.getpid()}")
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether process `pid` runs (a zombie, killed and not yet reaped, does not)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        state = Path(f"/proc/{pid}/status").read_text().split("State:")[1].split()[0]
+        return state not in ("Z", "X")
+    except (OSError, IndexError):
+        return True
+
+
+def remove_stale_tmp_files(root: str | os.PathLike) -> list[Path]:
+    """Deletes the `.NAME.tmp.PID` files under `root` whose writer is dead (killed mid-write); returns them."""
+    removed = []
+    for p in Path(root).rglob(".*.tmp.*"):
+        m = _TMP_NAME.match(p.name)
+        if m and p.is_file() and int(m.group(1)) != os.getpid() and not pid_alive(int(m.group(1))):
+            p.unlink(missing_ok=True)
+            removed.append(p)
+    return removed
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Writes `data` to `path` atomically (tmp file in the same directory + fsync + os.replace)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.{os.getpid()}")
+    tmp = tmp_path_for(path)
     try:
         with open(tmp, "wb") as f:
             f.write(data)

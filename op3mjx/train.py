@@ -1073,6 +1073,8 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
         raise RunConfigError(f"invalid environment settings: {e}") from e
     obs_size, action_size = int(environment.observation_size), int(environment.action_size)
     out.mkdir(parents=True, exist_ok=True)
+    for p in run_io.remove_stale_tmp_files(out):  # a killed run's half-written files
+        _log(f"removed {p}, left by a killed writer")
     resuming = state.start_update > 0
     env_info = environment_info()
     sessions = list((state.previous or {}).get("sessions", []))

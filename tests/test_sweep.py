@@ -25,6 +25,7 @@ import pytest
 
 from experiments import paper_results as paper
 from experiments import sweep, tables
+from op3mjx import run_io
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -300,6 +301,7 @@ def killed_and_resumed(tmp_path_factory):
     stamp = {c: (out / "cells" / c / "summary.json").stat().st_mtime_ns for c in E2E_CELLS
              if (out / "cells" / c / "summary.json").is_file()}
     metrics_before = (out / "cells" / first / "metrics.csv").read_text()
+    (out / f".summary.csv.tmp.{proc.pid}").write_text("half")  # as if killed while writing it
     t1 = time.time()
     run2 = subprocess.run(_sweep_cmd(out), cwd=REPO, env=_env(), capture_output=True, text=True, timeout=1200)
     resumed_time = time.time() - t1
@@ -357,7 +359,8 @@ def test_sweep_writes_every_output(killed_and_resumed):
         with np.load(out / "records" / f"{name}.npz") as z:
             assert z["acc"].shape[1:] == (128, 3) and z["gait"].shape[1:] == (6,)
             assert z["acc"].shape[0] == z["active"].shape[0] == 8  # episode_steps of the smoke preset
-    assert not list(out.rglob(".*.tmp.*"))  # no temporary file left behind
+    assert not list(out.rglob(".*.tmp.*"))  # no temporary file left behind, the killed sweep's removed:
+    assert f"removed {out}/.summary.csv.tmp." in killed_and_resumed["run2"].stdout
 
 
 def test_rerun_of_a_finished_sweep_skips_everything(killed_and_resumed):
@@ -391,4 +394,4 @@ def test_a_running_sweep_holds_its_folder(tmp_path, capsys):
     finally:
         holder.kill()
         holder.wait()
-    assert not sweep._pid_alive(holder.pid)  # a killed sweep's stale lock is taken over (end-to-end test)
+    assert not run_io.pid_alive(holder.pid)  # a killed sweep's stale lock is taken over (end-to-end test)
