@@ -114,13 +114,10 @@ METRIC_NAMES = REWARD_TERMS + (
 IMPACT_METRIC = "ball_impulse"  # N s of normal contact impulse from balls on the robot (impact scenarios only)
 
 
-# MJX physics as module-level jitted functions of the model: every env on the same model (any episode
+# MJX physics as a module-level jitted function of the model: every env on the same model (any episode
 # length, preprocessing or wrapper) then shares one trace of MJX, which costs seconds on a CPU (a second
-# env's vmapped step traces in 0.3 s instead of 4-6 s). XLA inlines the calls: the compiled env step has
+# env's vmapped step traces in 0.3 s instead of 4-6 s). XLA inlines the call: the compiled env step has
 # the same ops as with the model closed over.
-mjx_forward = jax.jit(mjx.forward)
-
-
 @functools.partial(jax.jit, static_argnames="acc_adr")
 def step_and_sample(sys: mjx.Model, data: mjx.Data, ctrl: jax.Array, acc_adr: int) -> tuple[mjx.Data, jax.Array]:
     """Steps MJX once per row of ctrl (T, nu); returns the final data and the accelerometer reading after
@@ -311,7 +308,8 @@ class OP3Env(Env):
             extra.update(ball_age=jnp.full(cfg.count, cfg.flight_steps, jnp.int32), ball_next=jnp.zeros((), jnp.int32))
         if self._imu:
             extra["imu_bias"] = self.config.randomization.imu_bias_std * jax.random.normal(k_bias, (3,))
-        data, window, _ = self._simulate(mjx_forward(self.sys, data), gait.joint_targets(in_place, times), vibration)
+        # no mjx.forward first: mjx.step starts with one (a separate forward doubled the reset's compile time)
+        data, window, _ = self._simulate(data, gait.joint_targets(in_place, times), vibration)
         phase = jnp.float32(gait.phase_marks(self.default_gait).p1)
         action = jnp.zeros(self.action_size)
         metrics = {name: jnp.zeros(()) for name in self.metric_names}
