@@ -760,6 +760,12 @@ def serialize_params(params) -> bytes:
     return serialization.msgpack_serialize(serialization.to_state_dict(jax.device_get(params)))
 
 
+@functools.lru_cache(maxsize=None)
+def _deterministic_policy(make_policy: Callable) -> Callable:
+    """`policy(params, obs, key)` of brax's `make_policy`; params: (normalizer_params, policy_params)."""
+    return lambda params, obs, key: make_policy(params, deterministic=True)(obs, key)
+
+
 def policy_actions(inference_fn: Callable, obs: np.ndarray) -> np.ndarray:
     """Deterministic actions of `inference_fn` on a batch of observations (the reload check).
 
@@ -1151,8 +1157,10 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
 
     # final deterministic evaluation on held episodes
     t_eval = time.time()
-    result = rollout.evaluate(environment, policy, num_episodes=cfg.eval_episodes, seed=cfg.eval_seed,
-                              record_episodes=1)
+    # the weights as an argument, not constants: runs with the same env and policy network (other algorithms,
+    # seeds, a resumed run) share one compiled evaluation through the persistent compile cache
+    result = rollout.evaluate(environment, _deterministic_policy(make_policy), num_episodes=cfg.eval_episodes,
+                              seed=cfg.eval_seed, record_episodes=1, params=(params[0], params[1]))
     eval_summary = result.summary()
     eval_time = time.time() - t_eval
     run_io.atomic_write_bytes(out / EVAL_RECORD_FILE, result.episode_record_npz())
