@@ -381,14 +381,20 @@ def record_done(path_json: Path) -> bool:
     return path_json.is_file() and path_json.with_suffix(".npz").is_file()
 
 
-def run_baseline(out: Path, env_config, eval_episodes: int, eval_seed: int) -> dict:
-    """The default gait (zero policy) on the held episodes; writes records/default_gait.* and baseline.json."""
+def run_baseline(out: Path, run_config, eval_episodes: int, eval_seed: int) -> dict:
+    """The default gait (action 0) on the held episodes; writes records/default_gait.* and baseline.json.
+
+    run_config: a cell's train.RunConfig (raw preprocessing): its env, and its policy network with zeroed
+    weights as the policy, so the evaluation is the same compiled program as that cell's own."""
     from op3mjx import env as env_lib
-    from op3mjx import rollout
+    from op3mjx import rollout, train
     t0 = time.time()
+    plan = train.validate(run_config)
+    env_config = plan.env_config
     env = env_lib.OP3Env(env_config)
-    result = rollout.evaluate(env, rollout.zero_policy, num_episodes=eval_episodes, seed=eval_seed,
-                              record_episodes=1)
+    policy, params = train.default_gait_policy(plan.network, int(env.observation_size), int(env.action_size))
+    result = rollout.evaluate(env, policy, num_episodes=eval_episodes, seed=eval_seed, record_episodes=1,
+                              params=params)
     rec = out / RECORDS_DIR / f"{BASELINE_RECORD}.npz"
     run_io.atomic_write_bytes(rec, result.episode_record_npz())
     summary = {"policy": "default gait (action 0)", "eval": result.summary(), "eval_episodes": eval_episodes,
@@ -515,7 +521,7 @@ def _worker_job(kind: str, payload: dict, log_path: str) -> dict:
     os.dup2(fd, 2)
     try:
         if kind == "baseline":
-            run_baseline(Path(payload["out"]), payload["env_config"], payload["eval_episodes"], payload["eval_seed"])
+            run_baseline(Path(payload["out"]), payload["run_config"], payload["eval_episodes"], payload["eval_seed"])
             return {"cell": "baseline", "status": "evaluated"}
         return run_cell(payload["cell"], Path(payload["out"]), progress=True)  # train.run's bar: in the log
     except BaseException:
@@ -584,7 +590,7 @@ def _metrics_env_steps(run_dir: Path) -> int:
         return 0
 
 
-def execute(plan: Plan, config: dict, baseline_env_config) -> list[str]:
+def execute(plan: Plan, config: dict, baseline_run_config) -> list[str]:
     """Runs the baseline and every unfinished cell; returns the failures (cell: error)."""
     progress = _Progress(plan)
     failures: list[str] = []
@@ -604,7 +610,7 @@ def execute(plan: Plan, config: dict, baseline_env_config) -> list[str]:
         if need_baseline:
             _log("baseline: evaluating the untrained default gait on the held episodes")
             t = time.time()
-            run_baseline(plan.out, baseline_env_config, s["eval_episodes"], s["eval_seed"])
+            run_baseline(plan.out, baseline_run_config, s["eval_episodes"], s["eval_seed"])
             _log(f"baseline: done in {_fmt_s(time.time() - t)}")
         for cell in todo:
             progress.start(cell)
@@ -632,7 +638,7 @@ def execute(plan: Plan, config: dict, baseline_env_config) -> list[str]:
     try:
         if need_baseline:
             _log("baseline: evaluating the untrained default gait on the held episodes")
-            f = pool.submit(_worker_job, "baseline", {"out": str(plan.out), "env_config": baseline_env_config,
+            f = pool.submit(_worker_job, "baseline", {"out": str(plan.out), "run_config": baseline_run_config,
                                                       "eval_episodes": s["eval_episodes"],
                                                       "eval_seed": s["eval_seed"]},
                             str(plan.out / LOGS_DIR / "baseline.log"))
@@ -801,8 +807,8 @@ def main(argv: list[str] | None = None) -> int:
         config = write_config(plan, argv, env_vars)
         from op3mjx import train
         raw_cfg = dataclasses.replace(plan.cells[0].run_config, preprocess="raw")
-        baseline_env = train.validate(raw_cfg).env_config  # same env as the cells; the zero policy ignores obs
-        failures = execute(plan, config, baseline_env)
+        train.validate(raw_cfg)  # bad settings fail here, before any worker starts
+        failures = execute(plan, config, raw_cfg)  # the baseline: the cells' env and network, weights zeroed
         rows = write_summaries(plan, config)
         figures = []
         if not args.no_figures:

@@ -766,6 +766,17 @@ def _deterministic_policy(make_policy: Callable) -> Callable:
     return lambda params, obs, key: make_policy(params, deterministic=True)(obs, key)
 
 
+def default_gait_policy(network: NetworkConfig, obs_size: int, action_size: int) -> tuple[Callable, Any]:
+    """`(policy(params, obs, key), params)`: the policy network of `network` with its weights zeroed, so
+    every action is exactly 0 (the default gait), evaluated by the same compiled program as a trained policy."""
+    import jax
+    from brax.training.agents.ppo import networks as ppo_networks
+    networks = _build_networks(network, obs_size, action_size)
+    normalizer, policy_params, _ = _params_template(networks, obs_size)
+    zeros = jax.tree_util.tree_map(np.zeros_like, jax.device_get(policy_params))
+    return _deterministic_policy(ppo_networks.make_inference_fn(networks)), (jax.device_get(normalizer), zeros)
+
+
 def policy_actions(inference_fn: Callable, obs: np.ndarray) -> np.ndarray:
     """Deterministic actions of `inference_fn` on a batch of observations (the reload check).
 

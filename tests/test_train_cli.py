@@ -469,3 +469,13 @@ def test_init_from_warm_starts_and_refuses_params_that_do_not_fit(tiny_run, tmp_
     refused(["--init-from", tiny_run, "--set", "net.policy_hidden_layer_sizes=8"], r"network .* there")
     refused(["--init-from", tmp_path / "nowhere"], r"policy.json not found")
     refused(["--init-from", tiny_run, "--algo", "ppo_brax"], r"--init-from needs one of our training loops")
+
+
+def test_default_gait_policy_is_the_policy_network_acting_exactly_zero():
+    obs_size, action_size = 391, 6
+    policy, params = train.default_gait_policy(train.NetworkConfig(), obs_size, action_size)
+    obs = jnp.asarray(np.random.default_rng(0).normal(size=(5, obs_size)) * 3, jnp.float32)
+    actions = jax.vmap(lambda o: policy(params, o, jax.random.PRNGKey(0))[0])(obs)
+    assert actions.shape == (5, action_size) and np.all(np.asarray(actions) == 0.0)
+    trained = jax.tree_util.tree_map(lambda a: np.full_like(a, 0.1), params)  # same structure, other weights
+    assert np.all(np.asarray(jax.vmap(lambda o: policy(trained, o, jax.random.PRNGKey(0))[0])(obs)) != 0.0)
