@@ -12,7 +12,7 @@ median of `--repeats` calls, compile excluded):
 Per-device and total env steps/s and physics steps/s (= env steps/s x 128) are reported.
 
 Without several accelerators, simulate N host (CPU) devices with `--simulate-host-devices`: each N
-then runs in a subprocess with `JAX_PLATFORMS=cpu` and
+that this CPU process lacks (N > 1, usually) runs in a subprocess with `JAX_PLATFORMS=cpu` and
 `XLA_FLAGS=--xla_force_host_platform_device_count=N` (set by hand for a single run). Simulated
 devices share the same CPU cores, so this checks that the sharded path runs, not how fast it is.
 
@@ -132,7 +132,9 @@ def main(argv: list[str] | None = None) -> None:
     rows = [measure(env, "num_envs", jax.devices()[:1], n, args.env_steps, args.repeats)
             for n in sorted(set(args.num_envs))]
     for n in sorted(set(args.devices)):
-        rows.append(simulated_device_row(args, n) if args.simulate_host_devices else device_sweep_row(env, args, n))
+        # simulating: a count this CPU process already has runs here (same programs as the num_envs rows)
+        here = not args.simulate_host_devices or (info["platform"] == "cpu" and n <= jax.local_device_count())
+        rows.append(device_sweep_row(env, args, n) if here else simulated_device_row(args, n))
     add_speedups(rows)
     config = {"terrain": args.terrain, "preprocess": args.preprocess, "env_steps": args.env_steps,
               "physics_steps_per_env_step": env_throughput.PHYSICS_STEPS_PER_ENV_STEP, "repeats": args.repeats,

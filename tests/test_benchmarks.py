@@ -84,15 +84,21 @@ def test_profile_env_step(tmp_path, compile_cache):
 
 
 def test_scaling(tmp_path, compile_cache):
-    result = run_script("scaling", ["--num-envs", "2", "--devices", "1", "--envs-per-device", "2", *TINY],
-                        tmp_path, compile_cache)
-    sweeps = {r["sweep"]: r for r in result["rows"]}
-    assert set(sweeps) == {"num_envs", "devices"}
-    for row in sweeps.values():
-        assert row["status"] == "ok" and row["num_envs"] == 2 and row["num_devices"] == 1
-        assert row["physics_steps_per_s_per_device"] == row["physics_steps_per_s"] > 0
+    # 1 device here (the num_envs row's programs), 2 simulated host devices in a subprocess
+    result = run_script("scaling", ["--num-envs", "2", "--devices", "1", "2", "--envs-per-device", "2",
+                                    "--simulate-host-devices", *TINY], tmp_path, compile_cache)
+    rows = {(r["sweep"], r["num_devices"]): r for r in result["rows"]}
+    assert set(rows) == {("num_envs", 1), ("devices", 1), ("devices", 2)}
+    assert all(r["status"] == "ok" for r in rows.values())
+    for row in (rows["num_envs", 1], rows["devices", 1]):
+        assert row["num_envs"] == 2 and row["physics_steps_per_s_per_device"] == row["physics_steps_per_s"] > 0
         assert row["speedup"] == 1.0
-    assert sweeps["devices"]["efficiency"] == 1.0
+    two = rows["devices", 2]
+    assert two["num_envs"] == 4 and two["info"]["device_count"] == 2 and "info" not in rows["devices", 1]
+    assert two["physics_steps_per_s_per_device"] == pytest.approx(two["physics_steps_per_s"] / 2)
+    assert rows["devices", 1]["efficiency"] == 1.0
+    assert two["speedup"] == pytest.approx(two["physics_steps_per_s"] / rows["devices", 1]["physics_steps_per_s"])
+    assert two["efficiency"] == pytest.approx(two["speedup"] / 2)
 
 
 def test_train_throughput(tmp_path, compile_cache):
@@ -104,16 +110,6 @@ def test_train_throughput(tmp_path, compile_cache):
     assert row["physics_steps_per_s"] == pytest.approx(128 * row["env_steps_per_s"]) and row["env_steps_per_s"] > 0
     assert {"compile_s", "first_chunk_s", "slow_chunks", "wall_s", "updates", "peak_mem_bytes"} <= set(row)
     assert result["ratios"] == {} and result["targets"] == []  # no ppo row to compare with
-
-
-@pytest.mark.slow
-def test_scaling_simulated_devices(tmp_path, compile_cache):
-    result = run_script("scaling", ["--num-envs", "--devices", "1", "2", "--envs-per-device", "2",
-                                    "--simulate-host-devices", *TINY], tmp_path, compile_cache)
-    rows = {r["num_devices"]: r for r in result["rows"]}
-    assert set(rows) == {1, 2} and all(r["sweep"] == "devices" and r["status"] == "ok" for r in rows.values())
-    assert rows[2]["num_envs"] == 4 and rows[2]["info"]["device_count"] == 2
-    assert rows[2]["physics_steps_per_s_per_device"] == pytest.approx(rows[2]["physics_steps_per_s"] / 2)
 
 
 @pytest.mark.parametrize("module, args, message", [
