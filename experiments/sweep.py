@@ -9,7 +9,8 @@
 Each cell (algorithm, preprocessing, seed) is one `op3mjx.train.run` in OUT/cells/<algo>_<prep>_s<seed>/;
 its final deterministic evaluation runs on the SAME held episodes for every cell (one eval seed, one episode
 count: `eval_seed`, `eval_episodes`). The untrained default gait (action 0; the policy input, hence the
-preprocessing, does not matter) is evaluated once on those episodes as the baseline row.
+preprocessing, does not matter) is evaluated once on those episodes as the baseline row, as the cells'
+policy network with zeroed weights: the same compiled evaluation program as the raw cells' own.
 
 Presets (`PRESETS`; --terrain/--timesteps/--num-envs/--seeds/--eval-episodes/--episode-steps override):
   smoke  tiny (CI tests): 4 envs, 2 updates of 16 env steps per cell, 2 eval episodes of 8 gait steps, on
