@@ -79,13 +79,9 @@ def _run_dir_subject(path: Path) -> Subject:
     except (ValueError, KeyError, TypeError) as err:
         raise ValueError(f"{path} is not a readable op3mjx.train run dir: {err}") from None
     normalizer, policy_params, value = loaded.params
-    make_policy = loaded.make_policy
-
-    def act(params, obs, key):
-        return make_policy(params, deterministic=True)(obs, key)[0]
-
     zeros = jax.tree_util.tree_map(np.zeros_like, policy_params)
-    return Subject(str(path), "run_dir", loaded.env_config, act, loaded.params, (normalizer, zeros, value))
+    return Subject(str(path), "run_dir", loaded.env_config, train.deterministic_policy(loaded.make_policy),
+                   loaded.params, (normalizer, zeros, value))
 
 
 def heldout_terrains(terrain: str | scene.TerrainConfig, permutations: int = HELDOUT_PERMUTATIONS,

@@ -761,7 +761,7 @@ def serialize_params(params) -> bytes:
 
 
 @functools.lru_cache(maxsize=None)
-def _deterministic_policy(make_policy: Callable) -> Callable:
+def deterministic_policy(make_policy: Callable) -> Callable:
     """`policy(params, obs, key)` of brax's `make_policy`; params: (normalizer_params, policy_params)."""
     return lambda params, obs, key: make_policy(params, deterministic=True)(obs, key)
 
@@ -774,7 +774,7 @@ def default_gait_policy(network: NetworkConfig, obs_size: int, action_size: int)
     networks = _build_networks(network, obs_size, action_size)
     normalizer, policy_params, _ = _params_template(networks, obs_size)
     zeros = jax.tree_util.tree_map(np.zeros_like, jax.device_get(policy_params))
-    return _deterministic_policy(ppo_networks.make_inference_fn(networks)), (jax.device_get(normalizer), zeros)
+    return deterministic_policy(ppo_networks.make_inference_fn(networks)), (jax.device_get(normalizer), zeros)
 
 
 def policy_actions(inference_fn: Callable, obs: np.ndarray) -> np.ndarray:
@@ -1170,7 +1170,7 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
     t_eval = time.time()
     # the weights as an argument, not constants: runs with the same env and policy network (other algorithms,
     # seeds, a resumed run) share one compiled evaluation through the persistent compile cache
-    result = rollout.evaluate(environment, _deterministic_policy(make_policy), num_episodes=cfg.eval_episodes,
+    result = rollout.evaluate(environment, deterministic_policy(make_policy), num_episodes=cfg.eval_episodes,
                               seed=cfg.eval_seed, record_episodes=1, params=(params[0], params[1]))
     eval_summary = result.summary()
     eval_time = time.time() - t_eval
