@@ -160,6 +160,19 @@ def test_load_policy_reproduces_the_trained_policy(tiny_run):
     assert np.abs(train.policy_actions(fresh, check["obs"]) - check["actions"]).max() > 1e-3
 
 
+def test_robustness_subject_of_a_run_dir_is_the_trained_policy_and_its_default_gait(tiny_run):
+    from op3mjx import robustness
+    subject = robustness.load_subject(tiny_run)
+    assert subject.kind == "run_dir"
+    assert subject.env_config == env_lib.EnvConfig(terrain="flat", preprocess="raw", episode_steps=EPISODE_STEPS)
+    check = np.load(tiny_run / "policy_check.npz")
+    key = jax.random.PRNGKey(0)
+    actions = np.asarray(subject.act(subject.params, jnp.asarray(check["obs"]), key)[0])
+    np.testing.assert_allclose(actions, check["actions"], rtol=1e-6, atol=1e-6)
+    default = np.asarray(subject.act(subject.default_params, jnp.asarray(check["obs"]), key)[0])
+    np.testing.assert_array_equal(default, np.zeros_like(default))  # the untrained default gait: action 0
+
+
 # ------------------------------------------------------------------------------------ bad input ---
 
 @pytest.fixture
