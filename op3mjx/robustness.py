@@ -38,7 +38,8 @@ METRICS = ("success_rate", "no_fall_rate", "mean_distance_m", "acc_std_x", "acc_
 
 @dataclasses.dataclass
 class Subject:
-    """What is evaluated. act(params, obs, key) -> action; default_params give action 0."""
+    """What is evaluated. act(params, obs, key) -> action (policy folders) or brax's (action, extras) (run dirs),
+    as `rollout.evaluate` takes either; default_params give action 0."""
 
     path: str
     kind: str                 # "policy_dir" | "run_dir"
