@@ -157,17 +157,31 @@ def clock_schedule_policy(episode_steps: int, climb_action, cruise_action, climb
     return act
 
 
+def step_schedule_teacher(policy: deploy.Policy, config: EnvConfig, schedule: dict):
+    """`clock_schedule_policy` of a step-timed `schedule` (a result row with climb_at and SI-unit climb /
+    cruise values), for an env of `config` (which must observe its clock); `policy` gives the gait mapping."""
+    if not schedule.get("climb_at"):
+        raise ValueError("a step-timed schedule is needed (a result with climb_at, from --trigger step)")
+    if not config.observe_gait_step:
+        raise ValueError("the schedule is timed by the episode clock: the env must observe it (observe_gait_step)")
+    names = gait.POLICY_PARAM_NAMES
+    actions = {k: policy.values_to_action(np.array([schedule[k][n] for n in names])) for k in ("climb", "cruise")}
+    return clock_schedule_policy(config.episode_steps, actions["climb"], actions["cruise"], schedule["climb_at"])
+
+
+def load_step_schedule(path: str | Path) -> dict:
+    """The step schedule of a results file of this script: its `step_schedule` entry, else its best result."""
+    found = json.loads(Path(path).read_text())
+    return found["step_schedule"]["candidate"] if "step_schedule" in found else found["results"][0]
+
+
 def check_step_schedule_mjx(policy: deploy.Policy, terrain: str, schedule: dict, episodes: int,
                             seed: int) -> dict:
     """The step-timed `schedule` (a result row with climb_at) in the MJX training env, `episodes` episodes
     from the training evaluation's start offsets of `seed`: `rollout.EvalResult.summary()` + per-episode
     success."""
-    if not schedule.get("climb_at"):
-        raise ValueError("--mjx-check needs a step-timed schedule (a result with climb_at, from --trigger step)")
     config = dataclasses.replace(evaluate.env_config_for(policy, terrain), observe_gait_step=True)
-    names = gait.POLICY_PARAM_NAMES
-    actions = {k: policy.values_to_action(np.array([schedule[k][n] for n in names])) for k in ("climb", "cruise")}
-    act = clock_schedule_policy(config.episode_steps, actions["climb"], actions["cruise"], schedule["climb_at"])
+    act = step_schedule_teacher(policy, config, schedule)
     result = rollout.evaluate(OP3Env(config), act, num_episodes=episodes, seed=seed)
     return {**result.summary(), "success_per_episode": result.success.astype(int).tolist()}
 
@@ -225,8 +239,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _mjx_check(args: argparse.Namespace) -> int:
     try:
-        found = json.loads(Path(args.mjx_check).read_text())
-        schedule = found["step_schedule"]["candidate"] if "step_schedule" in found else found["results"][0]
+        schedule = load_step_schedule(args.mjx_check)
     except (OSError, ValueError, KeyError, IndexError) as err:
         sys.exit(f"--mjx-check {args.mjx_check}: not a results file of this script ({err})")
     t0 = time.time()

@@ -1,0 +1,98 @@
+"""A warm start for PPO on a staircase: the oracle's clock-timed gait schedule, cloned into the policy network.
+
+On `paper_x4` the open-loop gait falls at the first edge and PPO from scratch learned, in 5 minutes on an
+H100, to lurch forward and fall at the fourth platform (benchmarks/results/2026-12-17_nvidia_h100_training).
+The oracle search (`experiments/oracle_gait_search.py`) found that climbing on the first three gait steps and
+cruising after them crosses in 72% of MJX episodes. This script rolls that schedule out in the MJX env (with
+exploration noise in half of the envs), fits the training networks to it (`op3mjx.imitate`), evaluates the
+clone on the held evaluation episodes, and writes a run dir to start PPO from:
+
+    python -m experiments.warm_start --out results/warm_start/paper_x4
+    python -m op3mjx.train --algo ppo --terrain paper_x4 --set env.observe_gait_step=true \\
+        --init-from results/warm_start/paper_x4 --num-envs 4096 --timesteps 3000000 --out runs/ppo_warm
+
+The run dir holds the networks of `op3mjx.train`'s defaults and the env config of the clone (the clock
+observed); a PPO run with another network or observation size refuses it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import jax
+from brax.training.agents.ppo import networks as ppo_networks
+
+from experiments import oracle_gait_search
+from op3mjx import deploy, env as env_lib, imitate, rollout, scene, train
+from op3mjx.preprocess import PREPROCESSINGS
+
+DEFAULT_SCHEDULE = Path(__file__).resolve().parent.parent / "results" / "oracle_gait_search" / "paper_x4.json"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--schedule", default=str(DEFAULT_SCHEDULE), help="results file of oracle_gait_search")
+    p.add_argument("--terrain", default="paper_x4", choices=tuple(scene.TERRAIN_PRESETS))
+    p.add_argument("--preprocess", default="wavelet", choices=PREPROCESSINGS)
+    p.add_argument("--num-envs", type=int, default=256, help="teacher rollouts (one episode each)")
+    p.add_argument("--noise-std", type=float, default=0.3, help="pre-tanh action noise in the noisy envs")
+    p.add_argument("--noisy-fraction", type=float, default=0.5, help="share of envs that act with noise")
+    p.add_argument("--init-std", type=float, default=0.3, help="the clone's pre-tanh action std")
+    p.add_argument("--epochs", type=int, default=2000, help="full-batch Adam steps per network")
+    p.add_argument("--learning-rate", type=float, default=1e-3)
+    p.add_argument("--discount", type=float, default=0.99, help="for the value targets (PPO's discount)")
+    p.add_argument("--eval-episodes", type=int, default=128, help="held episodes for the clone and teacher (0: none)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="run dir to write (policy.json, params.msgpack, warm_start.json)")
+    args = p.parse_args(argv)
+    if args.num_envs < 1 or args.eval_episodes < 0:
+        p.error("--num-envs must be >= 1 and --eval-episodes >= 0")
+    network = train.NetworkConfig()
+    try:
+        schedule = oracle_gait_search.load_step_schedule(args.schedule)
+    except (OSError, ValueError, KeyError, IndexError, TypeError) as err:
+        sys.exit(f"warm_start: {err}")
+
+    config = env_lib.EnvConfig(terrain=args.terrain, preprocess=args.preprocess, observe_gait_step=True)
+    env = env_lib.OP3Env(config)
+    teacher = oracle_gait_search.step_schedule_teacher(deploy.Policy.load(oracle_gait_search.POLICY_DIR),
+                                                       config, schedule)
+    t0 = time.time()
+    demos = imitate.collect_demonstrations(env, teacher, args.num_envs, args.noise_std, args.noisy_fraction,
+                                           args.discount, args.seed)
+    t_collect = time.time() - t0
+    params, fit = imitate.fit_warm_start(demos, network, args.init_std, args.epochs, args.learning_rate, args.seed)
+    t_fit = time.time() - t0 - t_collect
+    print(f"{len(demos.obs)} samples from {demos.episodes} teacher episodes ({demos.successes} crossed) in "
+          f"{t_collect:.0f} s; fit in {t_fit:.0f} s: mean |action error| {fit['mean_action_error']:.3f}", flush=True)
+
+    evaluation = {}
+    if args.eval_episodes:
+        make_policy = train.deterministic_policy(ppo_networks.make_inference_fn(
+            train._build_networks(network, env.observation_size, env.action_size)))
+        for name, policy, kw in (("clone", make_policy, {"params": (params[0], params[1])}),
+                                 ("teacher", teacher, {})):
+            result = rollout.evaluate(env, policy, num_episodes=args.eval_episodes, seed=train.EVAL_SEED, **kw)
+            evaluation[name] = result.summary()
+            print(f"{name}: success {evaluation[name]['success_rate']:.3f}, distance "
+                  f"{evaluation[name]['mean_distance_m']:.2f} m, return {evaluation[name]['mean_return']:.1f}",
+                  flush=True)
+
+    info = {"what": "behaviour clone of the oracle's clock-timed gait schedule (experiments/warm_start.py)",
+            "argv": sys.argv[1:] if argv is None else argv, "schedule_file": args.schedule, "schedule": schedule,
+            "terrain": args.terrain, "preprocess": args.preprocess, "num_envs": args.num_envs,
+            "noise_std": args.noise_std, "noisy_fraction": args.noisy_fraction, "init_std": args.init_std,
+            "epochs": args.epochs, "learning_rate": args.learning_rate, "discount": args.discount,
+            "samples": len(demos.obs), "teacher_episodes": demos.episodes, "teacher_successes": demos.successes,
+            "fit": fit, "collect_s": t_collect, "fit_s": t_fit, "eval_seed": train.EVAL_SEED,
+            "evaluation": evaluation, "device": str(jax.devices()[0])}
+    out = imitate.write_warm_start(args.out, params, network, config, info)
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
