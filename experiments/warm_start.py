@@ -44,35 +44,43 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--epochs", type=int, default=2000, help="full-batch Adam steps per network")
     p.add_argument("--learning-rate", type=float, default=1e-3)
     p.add_argument("--discount", type=float, default=0.99, help="for the value targets (PPO's discount)")
+    p.add_argument("--dagger-rounds", type=int, default=1, help="rounds that roll out the last clone (with "
+                   "the same noise) and add its states, labelled by the teacher, before refitting (DAgger)")
     p.add_argument("--eval-episodes", type=int, default=128, help="held episodes for the clone and teacher (0: none)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="run dir to write (policy.json, params.msgpack, warm_start.json)")
     args = p.parse_args(argv)
-    if args.num_envs < 1 or args.eval_episodes < 0:
-        p.error("--num-envs must be >= 1 and --eval-episodes >= 0")
+    if args.num_envs < 1 or args.eval_episodes < 0 or args.dagger_rounds < 0:
+        p.error("--num-envs must be >= 1, --eval-episodes and --dagger-rounds >= 0")
     network = train.NetworkConfig()
+    config = env_lib.EnvConfig(terrain=args.terrain, preprocess=args.preprocess, observe_gait_step=True)
     try:
         schedule = oracle_gait_search.load_step_schedule(args.schedule)
+        teacher = oracle_gait_search.step_schedule_teacher(deploy.Policy.load(oracle_gait_search.POLICY_DIR),
+                                                           config, schedule)
     except (OSError, ValueError, KeyError, IndexError, TypeError) as err:
-        sys.exit(f"warm_start: {err}")
-
-    config = env_lib.EnvConfig(terrain=args.terrain, preprocess=args.preprocess, observe_gait_step=True)
+        sys.exit(f"warm_start: --schedule {args.schedule}: {err}")
     env = env_lib.OP3Env(config)
-    teacher = oracle_gait_search.step_schedule_teacher(deploy.Policy.load(oracle_gait_search.POLICY_DIR),
-                                                       config, schedule)
-    t0 = time.time()
-    demos = imitate.collect_demonstrations(env, teacher, args.num_envs, args.noise_std, args.noisy_fraction,
-                                           args.discount, args.seed)
-    t_collect = time.time() - t0
-    params, fit = imitate.fit_warm_start(demos, network, args.init_std, args.epochs, args.learning_rate, args.seed)
-    t_fit = time.time() - t0 - t_collect
-    print(f"{len(demos.obs)} samples from {demos.episodes} teacher episodes ({demos.successes} crossed) in "
-          f"{t_collect:.0f} s; fit in {t_fit:.0f} s: mean |action error| {fit['mean_action_error']:.3f}", flush=True)
+    make_policy = train.deterministic_policy(ppo_networks.make_inference_fn(
+        train._build_networks(network, env.observation_size, env.action_size)))
+    t0, demos, behaviour, rounds = time.time(), None, None, []
+    for k in range(1 + args.dagger_rounds):  # round 0 follows the teacher, later ones the last clone
+        new = imitate.collect_demonstrations(env, teacher, args.num_envs, args.noise_std, args.noisy_fraction,
+                                             args.discount, args.seed + k, behaviour=behaviour)
+        demos = new if demos is None else demos + new
+        params, fit = imitate.fit_warm_start(demos, network, args.init_std, args.epochs, args.learning_rate,
+                                             args.seed)
+        clone = (params[0], params[1])
+        behaviour = lambda obs, key, clone=clone: make_policy(clone, obs, key)[0]  # noqa: E731
+        rounds.append({"round": k, "collected_by": "teacher" if k == 0 else "clone", "samples": len(new.obs),
+                       "episodes": new.episodes, "crossed": new.successes, "fit": fit,
+                       "seconds": time.time() - t0})
+        print(f"round {k}: {len(new.obs)} samples from {new.episodes} episodes of the "
+              f"{rounds[-1]['collected_by']} ({new.successes} crossed); fit on {len(demos.obs)}: mean |action "
+              f"error| {fit['mean_action_error']:.3f} ({time.time() - t0:.0f} s)", flush=True)
 
     evaluation = {}
     if args.eval_episodes:
-        make_policy = train.deterministic_policy(ppo_networks.make_inference_fn(
-            train._build_networks(network, env.observation_size, env.action_size)))
         for name, policy, kw in (("clone", make_policy, {"params": (params[0], params[1])}),
                                  ("teacher", teacher, {})):
             result = rollout.evaluate(env, policy, num_episodes=args.eval_episodes, seed=train.EVAL_SEED, **kw)
@@ -86,8 +94,8 @@ def main(argv: list[str] | None = None) -> int:
             "terrain": args.terrain, "preprocess": args.preprocess, "num_envs": args.num_envs,
             "noise_std": args.noise_std, "noisy_fraction": args.noisy_fraction, "init_std": args.init_std,
             "epochs": args.epochs, "learning_rate": args.learning_rate, "discount": args.discount,
-            "samples": len(demos.obs), "teacher_episodes": demos.episodes, "teacher_successes": demos.successes,
-            "fit": fit, "collect_s": t_collect, "fit_s": t_fit, "eval_seed": train.EVAL_SEED,
+            "dagger_rounds": args.dagger_rounds,
+            "samples": len(demos.obs), "rounds": rounds, "fit": fit, "seconds": time.time() - t0, "eval_seed": train.EVAL_SEED,
             "evaluation": evaluation, "device": str(jax.devices()[0])}
     out = imitate.write_warm_start(args.out, params, network, config, info)
     print(f"wrote {out}")

@@ -41,16 +41,26 @@ class Demonstrations:
     episodes: int
     successes: int
 
+    def __add__(self, other: "Demonstrations") -> "Demonstrations":
+        """Both data sets in one (DAgger's aggregation)."""
+        return Demonstrations(np.concatenate([self.obs, other.obs]), np.concatenate([self.action, other.action]),
+                              np.concatenate([self.ret, other.ret]), self.episodes + other.episodes,
+                              self.successes + other.successes)
+
 
 def collect_demonstrations(env: env_lib.OP3Env, teacher: Callable, num_envs: int, noise_std: float,
-                           noisy_fraction: float, discount: float, seed: int) -> Demonstrations:
-    """Runs `num_envs` episodes (to `env.config.episode_steps`) of `teacher` in `env`; in the first
-    round(noisy_fraction * num_envs) envs the executed action is tanh(atanh(a) + noise_std * N(0, 1))."""
+                           noisy_fraction: float, discount: float, seed: int,
+                           behaviour: Callable | None = None) -> Demonstrations:
+    """Runs `num_envs` episodes (to `env.config.episode_steps`) in `env`, labelled with `teacher`'s actions.
+
+    The executed action a is `behaviour(obs, key)`'s (default: the teacher's; a clone's for DAgger), and in
+    the first round(noisy_fraction * num_envs) envs tanh(atanh(a) + noise_std * N(0, 1)) instead."""
     if num_envs < 1 or noise_std < 0 or not 0 <= noisy_fraction <= 1 or not 0 < discount <= 1:
         raise ValueError(f"collect_demonstrations: bad sizes (num_envs={num_envs}, noise_std={noise_std}, "
                          f"noisy_fraction={noisy_fraction}, discount={discount})")
     steps = env.config.episode_steps
     noisy = jnp.arange(num_envs) < round(noisy_fraction * num_envs)
+    behaviour = teacher if behaviour is None else behaviour
 
     @jax.jit
     def rollout(key):
@@ -59,11 +69,12 @@ def collect_demonstrations(env: env_lib.OP3Env, teacher: Callable, num_envs: int
 
         def one_step(carry, key):
             state, alive = carry
-            k_teacher, k_noise = jax.random.split(key)
+            k_teacher, k_act, k_noise = jax.random.split(key, 3)
             target = jax.vmap(teacher)(state.obs, jax.random.split(k_teacher, num_envs))
-            pre = jnp.arctanh(jnp.clip(target, -ACTION_LIMIT, ACTION_LIMIT))
+            act = jax.vmap(behaviour)(state.obs, jax.random.split(k_act, num_envs))
+            pre = jnp.arctanh(jnp.clip(act, -ACTION_LIMIT, ACTION_LIMIT))
             explore = jnp.tanh(pre + noise_std * jax.random.normal(k_noise, pre.shape))
-            executed = jnp.where(noisy[:, None], explore, target)
+            executed = jnp.where(noisy[:, None], explore, act)
             nxt = jax.vmap(env.step)(state, executed)
             record = (state.obs, target, nxt.reward, alive, nxt.metrics["success"])
             return (nxt, alive & (nxt.done < 0.5)), record

@@ -46,6 +46,9 @@ def test_clone_reproduces_the_teacher_and_loads_as_a_warm_start(tmp_path):
 
 def test_fit_refuses_empty_data_and_bad_settings():
     demos = _clock_demos(n=8)
+    both = demos + _clock_demos(n=4, seed=1)  # DAgger's aggregation
+    assert len(both.obs) == len(both.action) == len(both.ret) == 12 and both.episodes == 12
+    np.testing.assert_array_equal(both.obs[:8], demos.obs)
     empty = imitate.Demonstrations(obs=demos.obs[:0], action=demos.action[:0], ret=demos.ret[:0],
                                    episodes=0, successes=0)
     with pytest.raises(ValueError, match="no demonstration"):
@@ -75,3 +78,14 @@ def test_reward_to_go_stops_at_the_episode_end():
     alive = np.array([[True, True], [True, False], [False, False]])
     ret = imitate.reward_to_go(reward, alive, 0.9)
     np.testing.assert_allclose(ret, [[1.0 + 0.9 * 2.0, 5.0], [2.0, 0.0], [0.0, 0.0]], rtol=1e-6)
+
+
+def test_warm_start_cli_refuses_a_missing_or_position_timed_schedule(tmp_path):
+    from experiments import warm_start
+    with pytest.raises(SystemExit, match="--schedule"):
+        warm_start.main(["--schedule", str(tmp_path / "missing.json"), "--out", str(tmp_path / "ws")])
+    position = tmp_path / "position.json"  # a result row without climb_at: timed by position, not the clock
+    position.write_text('{"results": [{"climb": {}, "cruise": {}, "near_m": 0.05, "far_m": 0.15}]}')
+    with pytest.raises(SystemExit, match="step-timed"):
+        warm_start.main(["--schedule", str(position), "--out", str(tmp_path / "ws")])
+    assert not (tmp_path / "ws").exists()
