@@ -29,7 +29,13 @@ from experiments import oracle_gait_search
 from op3mjx import deploy, env as env_lib, imitate, rollout, scene, train
 from op3mjx.preprocess import PREPROCESSINGS
 
-DEFAULT_SCHEDULE = Path(__file__).resolve().parent.parent / "results" / "oracle_gait_search" / "paper_x4.json"
+REPO = Path(__file__).resolve().parent.parent
+DEFAULT_SCHEDULE = REPO / "results" / "oracle_gait_search" / "paper_x4.json"
+
+
+def _repo_relative(path: str) -> str:
+    resolved = Path(path).resolve()
+    return str(resolved.relative_to(REPO)) if resolved.is_relative_to(REPO) else str(path)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -90,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
                   flush=True)
 
     info = {"what": "behaviour clone of the oracle's clock-timed gait schedule (experiments/warm_start.py)",
-            "argv": sys.argv[1:] if argv is None else argv, "schedule_file": args.schedule, "schedule": schedule,
+            "argv": sys.argv[1:] if argv is None else argv, "schedule_file": _repo_relative(args.schedule), "schedule": schedule,
             "terrain": args.terrain, "preprocess": args.preprocess, "num_envs": args.num_envs,
             "noise_std": args.noise_std, "noisy_fraction": args.noisy_fraction, "init_std": args.init_std,
             "epochs": args.epochs, "learning_rate": args.learning_rate, "discount": args.discount,
