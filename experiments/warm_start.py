@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         sys.exit(f"warm_start: --schedule {args.schedule}: {err}")
     env = env_lib.OP3Env(config)
     make_policy = train.deterministic_policy(ppo_networks.make_inference_fn(
-        train._build_networks(network, env.observation_size, env.action_size)))
+        train.build_networks(network, env.observation_size, env.action_size)))
     t0, demos, behaviour, rounds = time.time(), None, None, []
     for k in range(1 + args.dagger_rounds):  # round 0 follows the teacher, later ones the last clone
         new = imitate.collect_demonstrations(env, teacher, args.num_envs, args.noise_std, args.noisy_fraction,

@@ -111,8 +111,8 @@ def fit_warm_start(demos: Demonstrations, network: train.NetworkConfig, init_std
     if len(demos.obs) == 0:
         raise ValueError("fit_warm_start: no demonstration samples")
     obs_size, action_size = demos.obs.shape[1], demos.action.shape[1]
-    networks = train._build_networks(network, obs_size, action_size)
-    template = train._params_template(networks, obs_size)
+    networks = train.build_networks(network, obs_size, action_size)
+    template = train.params_template(networks, obs_size)
     normalizer = running_statistics.update(template[0], jnp.asarray(demos.obs))
     obs = jnp.asarray(demos.obs)
     pre_mean = jnp.arctanh(jnp.clip(jnp.asarray(demos.action), -ACTION_LIMIT, ACTION_LIMIT))

@@ -738,14 +738,16 @@ def network_factory(network: NetworkConfig) -> Callable:
                              activation=_activation(network.activation))
 
 
-def _build_networks(network: NetworkConfig, obs_size: int, action_size: int):
+def build_networks(network: NetworkConfig, obs_size: int, action_size: int):
+    """brax PPONetworks of `network` for (obs_size,) observations and action_size actions."""
     from brax.training.acme import running_statistics
     from brax.training import types as brax_types
     normalize = running_statistics.normalize if network.normalize_observations else brax_types.identity_observation_preprocessor
     return network_factory(network)((obs_size,), action_size, preprocess_observations_fn=normalize)
 
 
-def _params_template(networks, obs_size: int):
+def params_template(networks, obs_size: int):
+    """Freshly initialised (normalizer, policy, value) params of `networks` (seed 0): the layout of params.msgpack."""
     import jax
     import jax.numpy as jnp
     from brax.training.acme import running_statistics, specs
@@ -771,8 +773,8 @@ def default_gait_policy(network: NetworkConfig, obs_size: int, action_size: int)
     every action is exactly 0 (the default gait), evaluated by the same compiled program as a trained policy."""
     import jax
     from brax.training.agents.ppo import networks as ppo_networks
-    networks = _build_networks(network, obs_size, action_size)
-    normalizer, policy_params, _ = _params_template(networks, obs_size)
+    networks = build_networks(network, obs_size, action_size)
+    normalizer, policy_params, _ = params_template(networks, obs_size)
     zeros = jax.tree_util.tree_map(np.zeros_like, jax.device_get(policy_params))
     return deterministic_policy(ppo_networks.make_inference_fn(networks)), (jax.device_get(normalizer), zeros)
 
@@ -813,9 +815,9 @@ def load_run(run_dir: str | os.PathLike) -> LoadedRun:
     network = from_dict(NetworkConfig, info["network"], "net")
     env_config = from_dict(env_lib.EnvConfig, info["env_config"], "env")
     obs_size, action_size = int(info["observation_size"]), int(info["action_size"])
-    networks = _build_networks(network, obs_size, action_size)
+    networks = build_networks(network, obs_size, action_size)
     state = serialization.msgpack_restore((run_dir / PARAMS_FILE).read_bytes())
-    params = serialization.from_state_dict(_params_template(networks, obs_size), state)
+    params = serialization.from_state_dict(params_template(networks, obs_size), state)
     return LoadedRun(ppo_networks.make_inference_fn(networks), params, env_config, network, obs_size,
                      action_size, info)
 

@@ -38,7 +38,7 @@ def test_clone_reproduces_the_teacher_and_loads_as_a_warm_start(tmp_path):
     act = np.asarray(jax.jit(lambda o: policy(o, jax.random.PRNGKey(0))[0])(demos.obs[:64]))
     np.testing.assert_allclose(act, demos.action[:64], atol=0.1)
     # the stochastic policy's std is the requested one (brax tanh-normal: softplus(raw) + 0.001)
-    out_net = train._build_networks(network, demos.obs.shape[1], 6).policy_network.apply(
+    out_net = train.build_networks(network, demos.obs.shape[1], 6).policy_network.apply(
         loaded.params[0], loaded.params[1], demos.obs[:64])
     std = jax.nn.softplus(jnp.split(out_net, 2, axis=-1)[1]) + 1e-3
     np.testing.assert_allclose(np.asarray(std), 0.3, atol=0.03)

@@ -155,8 +155,8 @@ def test_load_policy_reproduces_the_trained_policy(tiny_run):
     assert np.ptp(actions, axis=0).max() > 1e-3  # not a constant function
     # the check can fail: an untrained network of the same shape acts differently
     loaded = train.load_run(tiny_run)
-    nets = train._build_networks(loaded.network, loaded.observation_size, loaded.action_size)
-    fresh = loaded.make_policy(train._params_template(nets, loaded.observation_size), deterministic=True)
+    nets = train.build_networks(loaded.network, loaded.observation_size, loaded.action_size)
+    fresh = loaded.make_policy(train.params_template(nets, loaded.observation_size), deterministic=True)
     assert np.abs(train.policy_actions(fresh, check["obs"]) - check["actions"]).max() > 1e-3
 
 
@@ -464,8 +464,8 @@ def test_init_from_warm_starts_and_refuses_params_that_do_not_fit(tiny_run, tmp_
     config = run_io.read_json(out / "config.json")
     assert "--init-from" in config["cli"]
     a, b = train.load_run(tiny_run), train.load_run(out)
-    nets = train._build_networks(a.network, a.observation_size, a.action_size)
-    fresh = train._params_template(nets, a.observation_size)
+    nets = train.build_networks(a.network, a.observation_size, a.action_size)
+    fresh = train.params_template(nets, a.observation_size)
 
     def policy_gap(p, q):
         return max(float(np.abs(np.asarray(x) - np.asarray(y)).max())
