@@ -7,7 +7,7 @@ cruising after them crosses in 72% of MJX episodes. This script rolls that sched
 exploration noise in half of the envs), fits the training networks to it (`op3mjx.imitate`), evaluates the
 clone on the held evaluation episodes, and writes a run dir to start PPO from:
 
-    python -m experiments.warm_start --out results/warm_start/paper_x4
+    python -m experiments.warm_start --dagger-rounds 1 --out results/warm_start/paper_x4   # ~15 min on 2 CPU cores
     python -m op3mjx.train --algo ppo --terrain paper_x4 --set env.observe_gait_step=true \\
         --init-from results/warm_start/paper_x4 --num-envs 4096 --timesteps 3000000 --out runs/ppo_warm
 
@@ -43,7 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--schedule", default=str(DEFAULT_SCHEDULE), help="results file of oracle_gait_search")
     p.add_argument("--terrain", default="paper_x4", choices=tuple(scene.TERRAIN_PRESETS))
     p.add_argument("--preprocess", default="wavelet", choices=PREPROCESSINGS)
-    p.add_argument("--num-envs", type=int, default=256, help="teacher rollouts (one episode each)")
+    p.add_argument("--num-envs", type=int, default=64, help="teacher rollouts (one episode each; on a small CPU "
+                   "keep it <= 64: larger MJX batches hung there, see README 'Known problems')")
     p.add_argument("--noise-std", type=float, default=0.3, help="pre-tanh action noise in the noisy envs")
     p.add_argument("--noisy-fraction", type=float, default=0.5, help="share of envs that act with noise")
     p.add_argument("--init-std", type=float, default=0.3, help="the clone's pre-tanh action std")
@@ -52,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--discount", type=float, default=0.99, help="for the value targets (PPO's discount)")
     p.add_argument("--dagger-rounds", type=int, default=1, help="rounds that roll out the last clone (with "
                    "the same noise) and add its states, labelled by the teacher, before refitting (DAgger)")
-    p.add_argument("--eval-episodes", type=int, default=128, help="held episodes for the clone and teacher (0: none)")
+    p.add_argument("--eval-episodes", type=int, default=32, help="held episodes for the clone and teacher (0: none)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="run dir to write (policy.json, params.msgpack, warm_start.json)")
     args = p.parse_args(argv)
