@@ -161,13 +161,7 @@ def write_warm_start(out_dir: str | Path, params: Any, network: train.NetworkCon
     `info` as warm_start.json; returns the dir."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    obs_size = int(np.shape(params[0].mean)[0])
-    run_io.atomic_write_bytes(out / train.PARAMS_FILE, train.serialize_params(params))
-    run_io.write_json(out / train.POLICY_FILE, {
-        "format": train.FORMAT, "algo": "imitation", "env_steps": 0, "observation_size": obs_size,
-        "action_size": len(env_lib.gait.POLICY_PARAM_NAMES), "network": network, "env_config": env_config,
-        "params_file": train.PARAMS_FILE,
-        "params_layout": "(normalizer_params, policy_params, value_params) state dict",
-    })
+    train.write_params(out, params, "imitation", 0, network, env_config, int(np.shape(params[0].mean)[0]),
+                       len(env_lib.gait.POLICY_PARAM_NAMES))
     run_io.write_json(out / "warm_start.json", {"written_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **info})
     return out

@@ -762,6 +762,17 @@ def serialize_params(params) -> bytes:
     return serialization.msgpack_serialize(serialization.to_state_dict(jax.device_get(params)))
 
 
+def write_params(out: Path, params, algo: str, env_steps: int, network: NetworkConfig,
+                 env_config: env_lib.EnvConfig, obs_size: int, action_size: int) -> None:
+    """params.msgpack + policy.json in `out`: what `load_run` (and `--init-from`, `op3mjx.export`) read."""
+    run_io.atomic_write_bytes(out / PARAMS_FILE, serialize_params(params))
+    run_io.write_json(out / POLICY_FILE, {
+        "format": FORMAT, "algo": algo, "env_steps": env_steps, "observation_size": obs_size,
+        "action_size": action_size, "network": network, "env_config": env_config,
+        "params_file": PARAMS_FILE, "params_layout": "(normalizer_params, policy_params, value_params) state dict",
+    })
+
+
 @functools.lru_cache(maxsize=None)
 def deterministic_policy(make_policy: Callable) -> Callable:
     """`policy(params, obs, key)` of brax's `make_policy`; params: (normalizer_params, policy_params)."""
@@ -1155,12 +1166,7 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
     params = jax.device_get(params)
 
     # trained params + what rebuilds the policy
-    run_io.atomic_write_bytes(out / PARAMS_FILE, serialize_params(params))
-    run_io.write_json(out / POLICY_FILE, {
-        "format": FORMAT, "algo": cfg.algo, "env_steps": env_steps, "observation_size": obs_size,
-        "action_size": action_size, "network": plan.network, "env_config": plan.env_config,
-        "params_file": PARAMS_FILE, "params_layout": "(normalizer_params, policy_params, value_params) state dict",
-    })
+    write_params(out, params, cfg.algo, env_steps, plan.network, plan.env_config, obs_size, action_size)
     policy = make_policy(params, deterministic=True)
     probe_obs = np.clip(np.random.default_rng(0).normal(size=(8, obs_size)), -plan.env_config.obs_clip,
                         plan.env_config.obs_clip).astype(np.float32)

@@ -20,17 +20,14 @@ def _clock_demos(n: int = 512, obs_size: int = 12, seed: int = 0) -> imitate.Dem
 
 
 def test_clone_reproduces_the_teacher_and_loads_as_a_warm_start(tmp_path):
-    demos = _clock_demos()
+    config = env_lib.EnvConfig(terrain="paper_x4", observe_gait_step=True)
+    demos = _clock_demos(obs_size=env_lib.observation_size(config))  # the env's observation size
     network = train.NetworkConfig()
     params, fit = imitate.fit_warm_start(demos, network, init_std=0.3, epochs=1500, learning_rate=1e-3, seed=0)
     assert fit["mean_action_error"] < 0.02 and fit["max_action_error"] < 0.25, fit
     assert fit["value_loss"] < 0.05 * fit["return_var"], fit
     np.testing.assert_allclose(np.asarray(params[0].mean), demos.obs.mean(0), atol=1e-4)  # normaliser fitted
 
-    config = env_lib.EnvConfig(terrain="paper_x4", observe_gait_step=True)
-    if env_lib.observation_size(config) != demos.obs.shape[1]:  # run dir for the real observation size
-        demos = _clock_demos(obs_size=env_lib.observation_size(config))
-        params, fit = imitate.fit_warm_start(demos, network, 0.3, 1500, 1e-3, 0)
     out = imitate.write_warm_start(tmp_path / "ws", params, network, config, {"fit": fit})
     train._check_init_from(out, network, env_lib.observation_size(config))  # accepted by --init-from
     loaded = train.load_run(out)
