@@ -457,3 +457,15 @@ def test_committed_policy_outwalks_the_default_gait_on_paper_x4(zero_policy_dir)
     assert not trained.nonfinite.any()
     assert default.distance.max() < 0.3
     assert trained.distance.mean() > default.distance.mean() + 0.2
+
+
+WARM_POLICY = Path(__file__).resolve().parent.parent / "assets" / "policies" / "ppo_paper_x4_warm"
+
+
+def test_warm_started_policy_crosses_paper_x4_in_native_mujoco():
+    """The shipped warm-started PPO policy (trained in MJX) crosses the x4 staircase closed loop in the C
+    engine in a good share of episodes (73% of 128 when measured), where the default gait never does."""
+    trained = evaluate.evaluate_mujoco(deploy.Policy.load(WARM_POLICY), "paper_x4", episodes=16, seed=1)
+    assert not trained.nonfinite.any()
+    assert trained.success.sum() >= 5
+    assert trained.distance[trained.success].min() > 1.2
