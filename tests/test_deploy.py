@@ -446,7 +446,7 @@ def test_mjx_backend_matches_native(zero_policy_dir):
     np.testing.assert_allclose(mjx.acc_std, native.acc_std, rtol=0.5)
 
 
-COMMITTED_POLICY = Path(__file__).resolve().parent.parent / "assets" / "policies" / "ppo_paper_x4"
+COMMITTED_POLICY = REPO / "assets" / "policies" / "ppo_paper_x4"
 
 
 def test_committed_policy_outwalks_the_default_gait_on_paper_x4(zero_policy_dir):
@@ -459,7 +459,7 @@ def test_committed_policy_outwalks_the_default_gait_on_paper_x4(zero_policy_dir)
     assert trained.distance.mean() > default.distance.mean() + 0.2
 
 
-WARM_POLICY = Path(__file__).resolve().parent.parent / "assets" / "policies" / "ppo_paper_x4_warm"
+WARM_POLICY = REPO / "assets" / "policies" / "ppo_paper_x4_warm"
 
 
 def test_warm_started_policy_crosses_paper_x4_in_native_mujoco():
