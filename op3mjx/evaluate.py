@@ -19,7 +19,7 @@ mjx: `op3mjx.rollout.evaluate` on `OP3Env` with the exported weights wrapped as 
   (normaliser + MLP + tanh(loc)); the env builds the observation with its own preprocessing.
 
 Both use the training env's settings stored in policy.json (time limit, fall thresholds, reward,
-physics) with the terrain replaced, and start episode i at the same x offset (uniform in
+physics) with the terrain replaced and without training-time randomisation (no IMU noise/bias), and start episode i at the same x offset (uniform in
 +-start_x_noise, drawn from the seed exactly as `rollout.evaluate`'s resets draw it), so the two
 backends' episodes correspond. Reports `rollout.EvalResult.summary()` (success/fall rates, mean
 distance, return, length, acc std x/y/z, reward terms) plus per-episode outcomes; with --json one
@@ -55,8 +55,9 @@ _UNITS = {"m": (1e3, "mm"), "rad": (180.0 / math.pi, "deg")}
 # ----- configuration -----
 def env_config_for(policy: deploy.Policy, terrain: str | scene.TerrainConfig | None = None,
                    scenario: str | scenarios.ScenarioConfig | None = None) -> EnvConfig:
-    """The training EnvConfig from policy.json, with the policy's own preprocessing/obs clip, `terrain`
-    and `scenario` (a scenario's own terrain replaces the training terrain; another `terrain` then raises)."""
+    """The training EnvConfig from policy.json, nominal (`nominal`), with the policy's own preprocessing/obs
+    clip, `terrain` and `scenario` (a scenario's own terrain replaces the training terrain; another
+    `terrain` then raises)."""
     stored = dict(policy.spec.get("env") or {})
     if stored:
         try:
@@ -73,9 +74,15 @@ def env_config_for(policy: deploy.Policy, terrain: str | scene.TerrainConfig | N
             raise ValueError(f"scenario {chosen.name!r} walks on its own terrain {chosen.terrain!r}; "
                              f"drop --terrain {scene.get_terrain(terrain).name}")
         terrain = chosen.terrain
-    return dataclasses.replace(config, terrain=terrain or config.terrain, preprocess=policy.preprocessing,
+    return dataclasses.replace(nominal(config), terrain=terrain or config.terrain, preprocess=policy.preprocessing,
                                preprocess_params=pre_params, obs_clip=policy.obs_clip,
                                scenario=config.scenario if scenario is None else scenario)
+
+
+def nominal(config: EnvConfig) -> EnvConfig:
+    """`config` without training-time domain randomisation (the stored IMU noise/bias): evaluation is of
+    the nominal robot and sensor, the same on both backends (native MuJoCo adds no IMU noise)."""
+    return dataclasses.replace(config, randomization=None)
 
 
 def check_matches_env(policy: deploy.Policy, config: EnvConfig) -> None:

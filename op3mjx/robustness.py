@@ -74,14 +74,14 @@ def _policy_dir_subject(path: Path) -> Subject:
 
 def _run_dir_subject(path: Path) -> Subject:
     import jax
-    from op3mjx import train
+    from op3mjx import evaluate, train
     try:
         loaded = train.load_run(path)
     except (ValueError, KeyError, TypeError) as err:
         raise ValueError(f"{path} is not a readable op3mjx.train run dir: {err}") from None
     normalizer, policy_params, value = loaded.params
     zeros = jax.tree_util.tree_map(np.zeros_like, policy_params)
-    return Subject(str(path), "run_dir", loaded.env_config, train.deterministic_policy(loaded.make_policy),
+    return Subject(str(path), "run_dir", evaluate.nominal(loaded.env_config), train.deterministic_policy(loaded.make_policy),
                    loaded.params, (normalizer, zeros, value))
 
 

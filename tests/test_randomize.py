@@ -152,3 +152,24 @@ def test_train_wires_randomisation_for_every_algorithm(tmp_path):
         stepped = jax.eval_shape(wrapped.step, state, jax.ShapeDtypeStruct((4, 6), jnp.float32))
         assert stepped.obs.shape == (4, environment.observation_size)
     assert environment.sys is not None and not isinstance(environment.sys.body_mass, jax.ShapeDtypeStruct)
+
+
+def test_evaluation_is_nominal_for_a_randomised_policy(tmp_path):
+    """A policy trained with IMU noise/bias is evaluated with the nominal sensor on both backends: the MJX
+    env built from its policy.json adds no noise, so it equals the env of the same config without it."""
+    from brax.training.acme import running_statistics, specs
+    from brax.training.agents.ppo import networks as ppo_networks
+    from op3mjx import deploy, evaluate, export, gait
+    noisy = EnvConfig(terrain="flat", preprocess="raw",
+                      randomization=RandomizationConfig(imu_noise_std=0.3, imu_bias_std=0.5))
+    obs_size = OP3Env(noisy).observation_size
+    nets = ppo_networks.make_ppo_networks(obs_size, len(gait.POLICY_PARAM_NAMES), preprocess_observations_fn=running_statistics.normalize)
+    params = (running_statistics.init_state(specs.Array((obs_size,), jnp.float32)),
+              nets.policy_network.init(jax.random.PRNGKey(0)), nets.value_network.init(jax.random.PRNGKey(1)))
+    policy = deploy.Policy.load(export.export_policy(params, noisy, tmp_path / "policy", algo="ppo"))
+    assert policy.spec["env"]["randomization"]["imu_noise_std"] == 0.3  # stored as trained
+    config = evaluate.env_config_for(policy)
+    assert dataclasses.replace(config, preprocess_params=()) == dataclasses.replace(noisy, randomization=None)
+    window = jnp.ones((128, 3))
+    sensed = OP3Env(config)._sensed(window, {}, jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(np.asarray(sensed), np.asarray(window))
