@@ -21,10 +21,20 @@ holds neither the position nor the step count: a memoryless policy on it must te
 accelerometer or encode a counter in its own previous action (`EnvConfig.observe_gait_step` adds the step
 count to the observation, which makes the step schedule a function of it).
 
+With several `--terrain` a candidate is ranked by its crossings on the worst of them. Flat ground and paper_x4
+together (2026-12-17, this repo's CPU; results/oracle_gait_search/flat_and_paper_x4.json, 950 perturbations
+of the step schedule): the step schedule falls on flat ground (0/5), because its climb on gait step 1 topples
+the robot there, and paper_x4 is not crossed without that climb; the best compromise crosses flat 21/21 and
+paper_x4 3/21. The accelerometer windows from which steps 0 and 1 are chosen are bit-identical on the two
+terrains, so no policy of (window, clock) can climb on step 1 on the staircase only: one controller for both
+needs a step-1 action that serves both (or a later, terrain-dependent recovery), not a copy of this schedule.
+
     python -m experiments.oracle_gait_search --terrain paper_x4 --samples 1000 --out /tmp/oracle.json
     python -m experiments.oracle_gait_search --around /tmp/oracle.json --samples 300 --out /tmp/oracle_refined.json
     python -m experiments.oracle_gait_search --trigger step --around results/oracle_gait_search/paper_x4.json \
         --sigma 0 --samples 1 --offsets=-0.05,-0.025,0,0.025,0.05      # re-check the step schedule
+    python -m experiments.oracle_gait_search --trigger step --around results/oracle_gait_search/paper_x4.json \
+        --keep-climb-at --sigma 0.1 --terrain flat paper_x4 --samples 150 --out /tmp/both.json
     python -m experiments.oracle_gait_search --mjx-check results/oracle_gait_search/paper_x4.json \
         --mjx-episodes 32 --out results/oracle_gait_search/paper_x4_mjx_step_schedule.json
 
@@ -143,6 +153,27 @@ def evaluate_candidate(policy, model, config: EnvConfig, candidate: dict, offset
             "climb_steps_per_episode": climbs / len(offsets)}
 
 
+def evaluate_on_terrains(policy, setups, candidate: dict, offsets) -> dict:
+    """`evaluate_candidate` on each (terrain name, model, config) of `setups`, merged into one row: `crossed`
+    and `episodes` summed, `crossed_per_terrain` {name: crossings}, the other numbers averaged."""
+    rows = {name: evaluate_candidate(policy, model, config, candidate, offsets) for name, model, config in setups}
+    first = next(iter(rows.values()))
+    if len(rows) == 1:
+        return first
+    return {**first, "crossed": sum(r["crossed"] for r in rows.values()),
+            "episodes": sum(r["episodes"] for r in rows.values()),
+            "crossed_per_terrain": {name: r["crossed"] for name, r in rows.items()},
+            "mean_x_at_end_m": float(np.mean([r["mean_x_at_end_m"] for r in rows.values()])),
+            "climb_steps_per_episode": float(np.mean([r["climb_steps_per_episode"] for r in rows.values()]))}
+
+
+def rank_key(row: dict) -> tuple:
+    """Best first: the fewest crossings on any one terrain (all of them must be crossed), then the total, then
+    the distance."""
+    worst = min(row.get("crossed_per_terrain", {"": row["crossed"]}).values())
+    return (-worst, -row["crossed"], -row["mean_x_at_end_m"])
+
+
 def clock_schedule_policy(episode_steps: int, climb_action, cruise_action, climb_at):
     """jnp policy `(obs, key) -> (6,) action` for an `OP3Env` that observes its episode clock (the last
     observation entry, `env.gait_step_feature`): `climb_action` on the gait steps in `climb_at` (0 = the
@@ -188,7 +219,8 @@ def check_step_schedule_mjx(policy: deploy.Policy, terrain: str, schedule: dict,
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--terrain", default="paper_x4", choices=tuple(scene.TERRAIN_PRESETS))
+    p.add_argument("--terrain", nargs="+", default=["paper_x4"], choices=tuple(scene.TERRAIN_PRESETS),
+                   help="one or more terrains: a candidate is ranked by its crossings on the worst of them")
     p.add_argument("--samples", type=int, default=60)
     p.add_argument("--offsets", default="-0.04,-0.02,0,0.02,0.04",
                    help="start x offsets (m), comma-separated (a leading minus needs --offsets=...)")
@@ -197,6 +229,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="climb by the distance to the next up-step edge, or at sampled gait-step indices")
     p.add_argument("--around", help="a JSON file this script wrote: perturb its best result instead of sampling")
     p.add_argument("--sigma", type=float, default=0.1, help="with --around: perturbation, x each range")
+    p.add_argument("--keep-climb-at", action="store_true", help="with --around and --trigger step: perturb the "
+                   "values but keep its climb steps")
     p.add_argument("--out", help="JSON file for the results (sorted, best first)")
     p.add_argument("--mjx-check", metavar="JSON", help="instead of searching: run this file's step schedule "
                    "(its step_schedule, else its best result with climb_at) in the MJX env")
@@ -206,27 +240,35 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.samples < 1 or args.mjx_episodes < 1:
         p.error("--samples and --mjx-episodes must be >= 1")
+    if args.keep_climb_at and not (args.around and args.trigger == "step"):
+        p.error("--keep-climb-at needs --around and --trigger step")
     if args.mjx_check:
+        if len(args.terrain) > 1:
+            p.error("--mjx-check runs on one --terrain")
         return _mjx_check(args)
     offsets = [float(v) for v in args.offsets.split(",")]
     policy = deploy.Policy.load(POLICY_DIR)
-    config = EnvConfig(terrain=args.terrain, preprocess=policy.preprocessing)
-    model = scene.build_model(scene.get_terrain(args.terrain), config.sim)
+    setups = []
+    for name in dict.fromkeys(args.terrain):
+        config = EnvConfig(terrain=name, preprocess=policy.preprocessing)
+        setups.append((name, scene.build_model(scene.get_terrain(name), config.sim), config))
     default = policy.action_to_values(np.zeros(policy.action_size))
     rng = np.random.default_rng(args.seed)
     around = json.loads(Path(args.around).read_text())["results"][0] if args.around else None
     t0, results = time.time(), []
     for i in range(args.samples):
         candidate = perturb_candidate(rng, around, args.sigma) if around else sample_candidate(rng, default)
-        if args.trigger == "step":  # fresh climb steps, except that --sigma 0 keeps those of --around
+        if args.trigger == "step":  # fresh climb steps, unless --sigma 0 or --keep-climb-at keeps those of --around
             prior = around.get("climb_at") if around else None
-            candidate["climb_at"] = tuple(prior) if prior is not None and args.sigma == 0 else sample_climb_steps(rng)
-        results.append(evaluate_candidate(policy, model, config, candidate, offsets))
-        best = max(results, key=lambda r: (r["crossed"], r["mean_x_at_end_m"]))
-        print(f"[{i + 1}/{args.samples}] crossed {results[-1]['crossed']}/{len(offsets)}; best so far "
-              f"{best['crossed']}/{len(offsets)} ({time.time() - t0:.0f} s)", flush=True)
-    results.sort(key=lambda r: (-r["crossed"], -r["mean_x_at_end_m"]))
-    report = {"terrain": args.terrain, "offsets": offsets, "seed": args.seed, "samples": args.samples,
+            keep = prior is not None and (args.sigma == 0 or args.keep_climb_at)
+            candidate["climb_at"] = tuple(prior) if keep else sample_climb_steps(rng)
+        results.append(evaluate_on_terrains(policy, setups, candidate, offsets))
+        best = min(results, key=rank_key)
+        print(f"[{i + 1}/{args.samples}] crossed {_crossings(results[-1])}; best so far {_crossings(best)} "
+              f"({time.time() - t0:.0f} s)", flush=True)
+    results.sort(key=rank_key)
+    report = {"terrain": args.terrain[0] if len(setups) == 1 else [name for name, _, _ in setups],
+              "offsets": offsets, "seed": args.seed, "samples": args.samples,
               "trigger": args.trigger,
               "around": around, "sigma": args.sigma if around else None,
               "seconds": time.time() - t0, "results": results}
@@ -237,6 +279,12 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _crossings(row: dict) -> str:
+    per = row.get("crossed_per_terrain")
+    n = row["episodes"] // (len(per) if per else 1)
+    return ", ".join(f"{k} {v}/{n}" for k, v in per.items()) if per else f"{row['crossed']}/{n}"
+
+
 def _mjx_check(args: argparse.Namespace) -> int:
     try:
         schedule = load_step_schedule(args.mjx_check)
@@ -244,12 +292,12 @@ def _mjx_check(args: argparse.Namespace) -> int:
         sys.exit(f"--mjx-check {args.mjx_check}: not a results file of this script ({err})")
     t0 = time.time()
     try:
-        summary = check_step_schedule_mjx(deploy.Policy.load(POLICY_DIR), args.terrain, schedule,
+        summary = check_step_schedule_mjx(deploy.Policy.load(POLICY_DIR), args.terrain[0], schedule,
                                           args.mjx_episodes, args.eval_seed)
     except ValueError as err:
         sys.exit(str(err))
     report = {"what": "the step-timed schedule of --mjx-check in the MJX training env (clock observed)",
-              "source": str(args.mjx_check), "terrain": args.terrain, "eval_seed": args.eval_seed,
+              "source": str(args.mjx_check), "terrain": args.terrain[0], "eval_seed": args.eval_seed,
               "schedule": schedule, "seconds": time.time() - t0, "device": str(jax.devices()[0]), **summary}
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)

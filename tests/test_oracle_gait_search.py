@@ -108,3 +108,24 @@ def test_mjx_check_refuses_a_position_schedule_and_a_bad_file(tmp_path):
     bad.write_text("{not json")
     with pytest.raises(SystemExit, match="not a results file"):
         og.main(["--mjx-check", str(bad)])
+
+
+def test_several_terrains_rank_by_the_worst_one(tmp_path):
+    """With several --terrain a row counts crossings per terrain and the ranking puts a candidate that crosses
+    both ahead of one with more crossings on one terrain only; --keep-climb-at keeps the climb steps."""
+    both = {"crossed": 6, "episodes": 10, "crossed_per_terrain": {"flat": 3, "paper_x4": 3}, "mean_x_at_end_m": 1.0}
+    lopsided = {"crossed": 9, "episodes": 10, "crossed_per_terrain": {"flat": 5, "paper_x4": 4}, "mean_x_at_end_m": 1.4}
+    one_sided = {"crossed": 8, "episodes": 10, "crossed_per_terrain": {"flat": 5, "paper_x4": 0}, "mean_x_at_end_m": 1.4}
+    assert sorted([one_sided, both, lopsided], key=og.rank_key) == [lopsided, both, one_sided]
+    out = tmp_path / "both.json"
+    assert og.main(["--trigger", "step", "--around", str(RESULTS), "--keep-climb-at", "--sigma", "0.05",
+                    "--samples", "2", "--offsets=0.0", "--terrain", "flat", "paper_x4", "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["terrain"] == ["flat", "paper_x4"]
+    committed = json.loads(RESULTS.read_text())["results"][0]["climb_at"]
+    for row in report["results"]:
+        assert set(row["crossed_per_terrain"]) == {"flat", "paper_x4"} and row["episodes"] == 2
+        assert row["crossed"] == sum(row["crossed_per_terrain"].values())
+        assert row["climb_at"] == committed
+    with pytest.raises(SystemExit):
+        og.main(["--keep-climb-at", "--samples", "1"])  # needs --around and --trigger step
