@@ -26,8 +26,10 @@ together (2026-12-17, this repo's CPU; results/oracle_gait_search/flat_and_paper
 of the step schedule): the step schedule falls on flat ground (0/5), because its climb on gait step 1 topples
 the robot there, and paper_x4 is not crossed without that climb; the best compromise crosses flat 21/21 and
 paper_x4 3/21. The accelerometer windows from which steps 0 and 1 are chosen are bit-identical on the two
-terrains, so no policy of (window, clock) can climb on step 1 on the staircase only: one controller for both
-needs a step-1 action that serves both (or a later, terrain-dependent recovery), not a copy of this schedule.
+terrains, so no policy of (window, clock) can climb on step 1 on the staircase only. The window before step 2
+does differ (by up to 18.6 m/s^2), and a staircase-aware oracle (`--stair-climb-from`: a milder climb on steps
+0-1 everywhere, a harder one on step 2 only where there are up-steps) crosses flat 21/21 and paper_x4 16/21:
+that is the teacher for one controller of both terrains, a policy that reads the staircase from that window.
 
     python -m experiments.oracle_gait_search --terrain paper_x4 --samples 1000 --out /tmp/oracle.json
     python -m experiments.oracle_gait_search --around /tmp/oracle.json --samples 300 --out /tmp/oracle_refined.json
@@ -35,6 +37,9 @@ needs a step-1 action that serves both (or a later, terrain-dependent recovery),
         --sigma 0 --samples 1 --offsets=-0.05,-0.025,0,0.025,0.05      # re-check the step schedule
     python -m experiments.oracle_gait_search --trigger step --around results/oracle_gait_search/paper_x4.json \
         --keep-climb-at --sigma 0.1 --terrain flat paper_x4 --samples 150 --out /tmp/both.json
+    python -m experiments.oracle_gait_search --trigger step --around /tmp/both.json --climb-at 0,1 \
+        --stair-climb-from results/oracle_gait_search/paper_x4.json --stair-climb-at 2 --sigma 0.08 \
+        --terrain flat paper_x4 --samples 300 --out /tmp/aware.json
     python -m experiments.oracle_gait_search --mjx-check results/oracle_gait_search/paper_x4.json \
         --mjx-episodes 32 --out results/oracle_gait_search/paper_x4_mjx_step_schedule.json
 
@@ -68,10 +73,13 @@ POLICY_DIR = Path(__file__).resolve().parent.parent / "assets" / "policies" / "p
 class OracleSchedule:
     """A stand-in for `deploy.Policy` in `evaluate.run_episode`: chooses each gait step's six parameters from
     the true trunk x (read from the episode's MjData, which it gets through the frame callback) or, with
-    `climb_at`, from the gait step's index alone (climb at those indices, 0 = the first step)."""
+    `climb_at`, from the gait step's index alone (climb at those indices, 0 = the first step). With
+    `stair_climb`, a terrain with up-steps uses that setting on the steps in `stair_climb_at` instead (a
+    staircase-aware oracle: a policy could tell the terrain apart from those steps' windows on)."""
 
     def __init__(self, policy: deploy.Policy, terrain: scene.TerrainConfig, cruise: np.ndarray,
-                 climb: np.ndarray, near: float, far: float, climb_at: tuple[int, ...] | None = None):
+                 climb: np.ndarray, near: float, far: float, climb_at: tuple[int, ...] | None = None,
+                 stair_climb: np.ndarray | None = None, stair_climb_at: tuple[int, ...] = ()):
         self.policy, self.cruise, self.climb, self.near, self.far = policy, cruise, climb, near, far
         self.climb_at = None if climb_at is None else frozenset(climb_at)
         self.observes_gait_step = False  # run_episode's question to a Policy: it counts steps itself
@@ -79,6 +87,8 @@ class OracleSchedule:
         self.base_gait, self.period_time = policy.base_gait, policy.period_time
         heights = (0.0,) + terrain.heights + (0.0,)
         self.up_edges = [x for x, h0, h1 in zip(terrain.platform_edges, heights[:-1], heights[1:]) if h1 > h0]
+        self.stair_climb = stair_climb if self.up_edges else None
+        self.stair_climb_at = frozenset(stair_climb_at)
         self.data = None
         self.climb_steps = 0
 
@@ -86,6 +96,10 @@ class OracleSchedule:
         self.data = data
 
     def act(self, window, current_gait=None, swing_flag=1.0, gait_step=None) -> deploy.GaitCommand:
+        if self.stair_climb is not None and self.step in self.stair_climb_at:
+            self.step += 1
+            self.climb_steps += 1
+            return self.policy.command(self.policy.values_to_action(self.stair_climb))
         if self.climb_at is not None:
             climbing = self.step in self.climb_at
         else:
@@ -139,7 +153,8 @@ def evaluate_candidate(policy, model, config: EnvConfig, candidate: dict, offset
     crossed, reached, climbs = 0, [], 0
     for x0 in offsets:
         oracle = OracleSchedule(policy, terrain, candidate["cruise"], candidate["climb"], candidate["near"],
-                                candidate["far"], candidate.get("climb_at"))
+                                candidate["far"], candidate.get("climb_at"), candidate.get("stair_climb"),
+                                tuple(candidate.get("stair_climb_at", ())))
         ep = evaluate.run_episode(oracle, model, config, float(x0), frame_callback=oracle.frame)
         crossed += bool(ep.success)
         reached.append(float(oracle.data.qpos[0]))
@@ -149,6 +164,9 @@ def evaluate_candidate(policy, model, config: EnvConfig, candidate: dict, offset
             "climb": dict(zip(names, map(float, candidate["climb"]))),
             "near_m": float(candidate["near"]), "far_m": float(candidate["far"]),
             "climb_at": None if candidate.get("climb_at") is None else [int(k) for k in candidate["climb_at"]],
+            **({} if candidate.get("stair_climb") is None else {
+                "stair_climb": dict(zip(names, map(float, candidate["stair_climb"]))),
+                "stair_climb_at": [int(k) for k in candidate["stair_climb_at"]]}),
             "crossed": crossed, "episodes": len(offsets), "mean_x_at_end_m": float(np.mean(reached)),
             "climb_steps_per_episode": climbs / len(offsets)}
 
@@ -231,6 +249,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sigma", type=float, default=0.1, help="with --around: perturbation, x each range")
     p.add_argument("--keep-climb-at", action="store_true", help="with --around and --trigger step: perturb the "
                    "values but keep its climb steps")
+    p.add_argument("--climb-at", help="with --trigger step: these climb steps (comma separated) for every candidate")
+    p.add_argument("--stair-climb-from", help="with --around and --trigger step: a results file whose best climb "
+                   "setting, perturbed, is used on terrains with up-steps at --stair-climb-at (an oracle that knows "
+                   "the terrain from those steps on)")
+    p.add_argument("--stair-climb-at", default="2", help="with --stair-climb-from: gait steps, comma separated")
     p.add_argument("--out", help="JSON file for the results (sorted, best first)")
     p.add_argument("--mjx-check", metavar="JSON", help="instead of searching: run this file's step schedule "
                    "(its step_schedule, else its best result with climb_at) in the MJX env")
@@ -240,8 +263,10 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.samples < 1 or args.mjx_episodes < 1:
         p.error("--samples and --mjx-episodes must be >= 1")
-    if args.keep_climb_at and not (args.around and args.trigger == "step"):
-        p.error("--keep-climb-at needs --around and --trigger step")
+    if (args.keep_climb_at or args.stair_climb_from) and not (args.around and args.trigger == "step"):
+        p.error("--keep-climb-at and --stair-climb-from need --around and --trigger step")
+    if args.climb_at is not None and args.trigger != "step":
+        p.error("--climb-at needs --trigger step")
     if args.mjx_check:
         if len(args.terrain) > 1:
             p.error("--mjx-check runs on one --terrain")
@@ -255,6 +280,9 @@ def main(argv: list[str] | None = None) -> int:
     default = policy.action_to_values(np.zeros(policy.action_size))
     rng = np.random.default_rng(args.seed)
     around = json.loads(Path(args.around).read_text())["results"][0] if args.around else None
+    stair_from = json.loads(Path(args.stair_climb_from).read_text())["results"][0] if args.stair_climb_from else None
+    if stair_from is not None:  # a staircase-aware result is refined around its own stair setting
+        stair_from = {**stair_from, "climb": stair_from.get("stair_climb", stair_from["climb"])}
     t0, results = time.time(), []
     for i in range(args.samples):
         candidate = perturb_candidate(rng, around, args.sigma) if around else sample_candidate(rng, default)
@@ -262,6 +290,11 @@ def main(argv: list[str] | None = None) -> int:
             prior = around.get("climb_at") if around else None
             keep = prior is not None and (args.sigma == 0 or args.keep_climb_at)
             candidate["climb_at"] = tuple(prior) if keep else sample_climb_steps(rng)
+            if args.climb_at is not None:
+                candidate["climb_at"] = tuple(int(k) for k in args.climb_at.split(","))
+        if stair_from is not None:
+            candidate["stair_climb"] = perturb_candidate(rng, stair_from, args.sigma)["climb"]
+            candidate["stair_climb_at"] = tuple(int(k) for k in args.stair_climb_at.split(","))
         results.append(evaluate_on_terrains(policy, setups, candidate, offsets))
         best = min(results, key=rank_key)
         print(f"[{i + 1}/{args.samples}] crossed {_crossings(results[-1])}; best so far {_crossings(best)} "

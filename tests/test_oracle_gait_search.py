@@ -76,6 +76,19 @@ def test_step_trigger_climbs_at_its_indices_only(policy):
     assert oracle.climb_steps == 3
 
 
+def test_stair_climb_only_on_terrains_with_up_steps(policy):
+    s = oracle_setting(policy)
+    stair = s["climb"] * 0.9
+    for terrain, expected in ((X4, stair), (scene.get_terrain("flat"), s["cruise"])):
+        oracle = og.OracleSchedule(policy, terrain, s["cruise"], s["climb"], s["near"], s["far"], climb_at=(0, 1),
+                                   stair_climb=stair, stair_climb_at=(2,))
+        got = [oracle.act(np.zeros((128, 3))).values for _ in range(4)]
+        np.testing.assert_allclose(got[0], s["climb"], atol=1e-6)
+        np.testing.assert_allclose(got[1], s["climb"], atol=1e-6)
+        np.testing.assert_allclose(got[2], expected, atol=1e-6)
+        np.testing.assert_allclose(got[3], s["cruise"], atol=1e-6)
+
+
 def test_committed_step_schedule_crosses_x4(policy):
     """results/oracle_gait_search/paper_x4.json's step schedule (37 of 41 offsets) from two of them."""
     best = json.loads(RESULTS.read_text())["results"][0]
@@ -127,5 +140,13 @@ def test_several_terrains_rank_by_the_worst_one(tmp_path):
         assert set(row["crossed_per_terrain"]) == {"flat", "paper_x4"} and row["episodes"] == 2
         assert row["crossed"] == sum(row["crossed_per_terrain"].values())
         assert row["climb_at"] == committed
-    with pytest.raises(SystemExit):
-        og.main(["--keep-climb-at", "--samples", "1"])  # needs --around and --trigger step
+    aware = tmp_path / "aware.json"
+    assert og.main(["--trigger", "step", "--around", str(RESULTS), "--climb-at", "0,1", "--stair-climb-from",
+                    str(RESULTS), "--stair-climb-at", "2", "--sigma", "0", "--samples", "1", "--offsets=0.0",
+                    "--terrain", "flat", "paper_x4", "--out", str(aware)]) == 0
+    row = json.loads(aware.read_text())["results"][0]
+    assert row["climb_at"] == [0, 1] and row["stair_climb_at"] == [2]
+    assert row["stair_climb"] == pytest.approx(json.loads(RESULTS.read_text())["results"][0]["climb"])
+    for bad in (["--keep-climb-at"], ["--stair-climb-from", str(RESULTS)], ["--climb-at", "0"]):
+        with pytest.raises(SystemExit):  # need --around and --trigger step
+            og.main(bad + ["--samples", "1"])
