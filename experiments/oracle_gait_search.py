@@ -195,27 +195,39 @@ def rank_key(row: dict) -> tuple:
 def clock_schedule_policy(episode_steps: int, climb_action, cruise_action, climb_at):
     """jnp policy `(obs, key) -> (6,) action` for an `OP3Env` that observes its episode clock (the last
     observation entry, `env.gait_step_feature`): `climb_action` on the gait steps in `climb_at` (0 = the
-    first), `cruise_action` on all others."""
+    first), `cruise_action` on all others (an action, or another such policy)."""
     climb_at = jnp.asarray(sorted(climb_at), jnp.int32)
-    climb_action, cruise_action = jnp.asarray(climb_action, jnp.float32), jnp.asarray(cruise_action, jnp.float32)
+    climb_action = jnp.asarray(climb_action, jnp.float32)
+    if callable(cruise_action):
+        otherwise = cruise_action
+    else:
+        cruise = jnp.asarray(cruise_action, jnp.float32)
+        otherwise = lambda obs, key: cruise  # noqa: E731
 
     def act(obs, key):
         step = jnp.round((obs[-1] + 1.0) * episode_steps / 2.0).astype(jnp.int32)
-        return jnp.where(jnp.any(step == climb_at), climb_action, cruise_action)
+        return jnp.where(jnp.any(step == climb_at), climb_action, otherwise(obs, key))
 
     return act
 
 
 def step_schedule_teacher(policy: deploy.Policy, config: EnvConfig, schedule: dict):
     """`clock_schedule_policy` of a step-timed `schedule` (a result row with climb_at and SI-unit climb /
-    cruise values), for an env of `config` (which must observe its clock); `policy` gives the gait mapping."""
+    cruise values), for an env of `config` (which must observe its clock); `policy` gives the gait mapping.
+    A staircase-aware row (stair_climb, stair_climb_at) uses its stair setting on those steps when
+    `config.terrain` has up-steps: the teacher knows the terrain, as the oracle did."""
     if not schedule.get("climb_at"):
         raise ValueError("a step-timed schedule is needed (a result with climb_at, from --trigger step)")
     if not config.observe_gait_step:
         raise ValueError("the schedule is timed by the episode clock: the env must observe it (observe_gait_step)")
     names = gait.POLICY_PARAM_NAMES
-    actions = {k: policy.values_to_action(np.array([schedule[k][n] for n in names])) for k in ("climb", "cruise")}
-    return clock_schedule_policy(config.episode_steps, actions["climb"], actions["cruise"], schedule["climb_at"])
+    keys = ("climb", "cruise") + (("stair_climb",) if schedule.get("stair_climb") else ())
+    actions = {k: policy.values_to_action(np.array([schedule[k][n] for n in names])) for k in keys}
+    act = clock_schedule_policy(config.episode_steps, actions["climb"], actions["cruise"], schedule["climb_at"])
+    terrain = scene.get_terrain(config.terrain)
+    if "stair_climb" not in actions or not any(b > a for a, b in zip((0.0,) + terrain.heights, terrain.heights)):
+        return act
+    return clock_schedule_policy(config.episode_steps, actions["stair_climb"], act, schedule["stair_climb_at"])
 
 
 def load_step_schedule(path: str | Path) -> dict:

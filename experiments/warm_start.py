@@ -41,7 +41,9 @@ def _repo_relative(path: str) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--schedule", default=str(DEFAULT_SCHEDULE), help="results file of oracle_gait_search")
-    p.add_argument("--terrain", default="paper_x4", choices=tuple(scene.TERRAIN_PRESETS))
+    p.add_argument("--terrain", nargs="+", default=["paper_x4"], choices=tuple(scene.TERRAIN_PRESETS),
+                   help="one or more terrains: --num-envs teacher episodes on each (a staircase-aware schedule "
+                   "climbs harder where there are up-steps); the run dir keeps the first one's env config")
     p.add_argument("--preprocess", default="wavelet", choices=PREPROCESSINGS)
     p.add_argument("--num-envs", type=int, default=64, help="teacher rollouts (one episode each; on a small CPU "
                    "keep it <= 64: larger MJX batches hung there, see README 'Known problems')")
@@ -60,51 +62,56 @@ def main(argv: list[str] | None = None) -> int:
     if args.num_envs < 1 or args.eval_episodes < 0 or args.dagger_rounds < 0:
         p.error("--num-envs must be >= 1, --eval-episodes and --dagger-rounds >= 0")
     network = train.NetworkConfig()
-    config = env_lib.EnvConfig(terrain=args.terrain, preprocess=args.preprocess, observe_gait_step=True)
+    terrains = list(dict.fromkeys(args.terrain))
+    configs = [env_lib.EnvConfig(terrain=t, preprocess=args.preprocess, observe_gait_step=True) for t in terrains]
     try:
         schedule = oracle_gait_search.load_step_schedule(args.schedule)
-        teacher = oracle_gait_search.step_schedule_teacher(deploy.Policy.load(oracle_gait_search.POLICY_DIR),
-                                                           config, schedule)
+        gait_policy = deploy.Policy.load(oracle_gait_search.POLICY_DIR)
+        teachers = [oracle_gait_search.step_schedule_teacher(gait_policy, c, schedule) for c in configs]
     except (OSError, ValueError, KeyError, IndexError, TypeError) as err:
         sys.exit(f"warm_start: --schedule {args.schedule}: {err}")
-    env = env_lib.OP3Env(config)
+    envs = [env_lib.OP3Env(c) for c in configs]
     make_policy = train.deterministic_policy(ppo_networks.make_inference_fn(
-        train.build_networks(network, env.observation_size, env.action_size)))
+        train.build_networks(network, envs[0].observation_size, envs[0].action_size)))
     t0, demos, behaviour, rounds = time.time(), None, None, []
     for k in range(1 + args.dagger_rounds):  # round 0 follows the teacher, later ones the last clone
-        new = imitate.collect_demonstrations(env, teacher, args.num_envs, args.noise_std, args.noisy_fraction,
-                                             args.discount, args.seed + k, behaviour=behaviour)
-        demos = new if demos is None else demos + new
+        for terrain, env, teacher in zip(terrains, envs, teachers):
+            new = imitate.collect_demonstrations(env, teacher, args.num_envs, args.noise_std, args.noisy_fraction,
+                                                 args.discount, args.seed + k, behaviour=behaviour)
+            demos = new if demos is None else demos + new
+            rounds.append({"round": k, "terrain": terrain, "collected_by": "teacher" if k == 0 else "clone",
+                           "samples": len(new.obs), "episodes": new.episodes, "crossed": new.successes})
         params, fit = imitate.fit_warm_start(demos, network, args.init_std, args.epochs, args.learning_rate,
                                              args.seed)
         clone = (params[0], params[1])
         behaviour = lambda obs, key, clone=clone: make_policy(clone, obs, key)[0]  # noqa: E731
-        rounds.append({"round": k, "collected_by": "teacher" if k == 0 else "clone", "samples": len(new.obs),
-                       "episodes": new.episodes, "crossed": new.successes, "fit": fit,
-                       "seconds": time.time() - t0})
-        print(f"round {k}: {len(new.obs)} samples from {new.episodes} episodes of the "
-              f"{rounds[-1]['collected_by']} ({new.successes} crossed); fit on {len(demos.obs)}: mean |action "
-              f"error| {fit['mean_action_error']:.3f} ({time.time() - t0:.0f} s)", flush=True)
+        rounds[-1].update(fit=fit, seconds=time.time() - t0)
+        collected = ", ".join(f"{r['terrain']} {r['samples']} samples ({r['crossed']}/{r['episodes']} crossed)"
+                              for r in rounds[-len(terrains):])
+        print(f"round {k}, by the {rounds[-1]['collected_by']}: {collected}; fit on {len(demos.obs)}: mean "
+              f"|action error| {fit['mean_action_error']:.3f} ({time.time() - t0:.0f} s)", flush=True)
 
     evaluation = {}
-    if args.eval_episodes:
+    evaluated = list(zip(terrains, envs, teachers)) if args.eval_episodes else []
+    for terrain, env, teacher in evaluated:
         for name, policy, kw in (("clone", make_policy, {"params": (params[0], params[1])}),
                                  ("teacher", teacher, {})):
             result = rollout.evaluate(env, policy, num_episodes=args.eval_episodes, seed=train.EVAL_SEED, **kw)
-            evaluation[name] = result.summary()
-            print(f"{name}: success {evaluation[name]['success_rate']:.3f}, distance "
-                  f"{evaluation[name]['mean_distance_m']:.2f} m, return {evaluation[name]['mean_return']:.1f}",
+            key = name if len(terrains) == 1 else f"{name}_{terrain}"
+            evaluation[key] = result.summary()
+            print(f"{key}: success {evaluation[key]['success_rate']:.3f}, distance "
+                  f"{evaluation[key]['mean_distance_m']:.2f} m, return {evaluation[key]['mean_return']:.1f}",
                   flush=True)
 
     info = {"what": "behaviour clone of the oracle's clock-timed gait schedule (experiments/warm_start.py)",
             "argv": sys.argv[1:] if argv is None else argv, "schedule_file": _repo_relative(args.schedule), "schedule": schedule,
-            "terrain": args.terrain, "preprocess": args.preprocess, "num_envs": args.num_envs,
+            "terrain": terrains[0] if len(terrains) == 1 else terrains, "preprocess": args.preprocess, "num_envs": args.num_envs,
             "noise_std": args.noise_std, "noisy_fraction": args.noisy_fraction, "init_std": args.init_std,
             "epochs": args.epochs, "learning_rate": args.learning_rate, "discount": args.discount,
             "dagger_rounds": args.dagger_rounds,
             "samples": len(demos.obs), "rounds": rounds, "fit": fit, "seconds": time.time() - t0, "eval_seed": train.EVAL_SEED,
             "evaluation": evaluation, "device": str(jax.devices()[0])}
-    out = imitate.write_warm_start(args.out, params, network, config, info)
+    out = imitate.write_warm_start(args.out, params, network, configs[0], info)
     print(f"wrote {out}")
     return 0
 

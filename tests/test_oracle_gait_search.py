@@ -112,6 +112,23 @@ def test_clock_schedule_policy_reads_the_step_from_the_episode_clock():
         np.testing.assert_array_equal(np.asarray(act(obs, None)), climb if k in (0, 1, 2, 7) else cruise, err_msg=str(k))
 
 
+def test_staircase_aware_teacher_climbs_harder_on_the_staircase_only(policy):
+    from op3mjx.env import gait_step_feature
+    row = dict(json.loads(RESULTS.read_text())["results"][0], climb_at=[0, 1], stair_climb_at=[2])
+    row["stair_climb"] = dict(row["climb"], foot_height=0.09)
+    actions = {}
+    for terrain in ("flat", "paper_x4"):
+        config = EnvConfig(terrain=terrain, preprocess=policy.preprocessing, observe_gait_step=True)
+        act = og.step_schedule_teacher(policy, config, row)
+        actions[terrain] = [np.asarray(act(np.array([0.0, gait_step_feature(k, config.episode_steps)], np.float32),
+                                           None)) for k in range(4)]
+    value = {k: policy.values_to_action(np.array([row[k][n] for n in NAMES])) for k in ("climb", "cruise", "stair_climb")}
+    for k, expected_flat, expected_x4 in ((0, "climb", "climb"), (1, "climb", "climb"), (2, "cruise", "stair_climb"),
+                                          (3, "cruise", "cruise")):
+        np.testing.assert_allclose(actions["flat"][k], value[expected_flat], atol=1e-6)
+        np.testing.assert_allclose(actions["paper_x4"][k], value[expected_x4], atol=1e-6)
+
+
 def test_mjx_check_refuses_a_position_schedule_and_a_bad_file(tmp_path):
     position = tmp_path / "position.json"
     position.write_text(json.dumps({"results": [{"climb_at": None}]}))
