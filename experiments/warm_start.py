@@ -11,8 +11,15 @@ clone on the held evaluation episodes, and writes a run dir to start PPO from:
     python -m op3mjx.train --algo ppo --terrain paper_x4 --set env.observe_gait_step=true \\
         --init-from results/warm_start/paper_x4 --num-envs 4096 --timesteps 3000000 --out runs/ppo_warm
 
+With several `--terrain` the teacher rolls out `--num-envs` episodes on each and one clone is fitted to all
+of them; a staircase-aware schedule (`results/oracle_gait_search/flat_and_paper_x4.json`) climbs harder on
+its stair steps only where the terrain has up-steps, so the clone must tell the terrain from the window:
+
+    python -m experiments.warm_start --schedule results/oracle_gait_search/flat_and_paper_x4.json \
+        --terrain paper_x4 flat --num-envs 32 --out results/warm_start/flat_and_paper_x4
+
 The run dir holds the networks of `op3mjx.train`'s defaults and the env config of the clone (the clock
-observed); a PPO run with another network or observation size refuses it.
+observed; the first terrain's); a PPO run with another network or observation size refuses it.
 """
 
 from __future__ import annotations
