@@ -469,3 +469,19 @@ def test_warm_started_policy_crosses_paper_x4_in_native_mujoco():
     assert not trained.nonfinite.any()
     assert trained.success.sum() >= 5
     assert trained.distance[trained.success].min() > 1.2
+
+
+CLONE_BOTH = REPO / "assets" / "policies" / "clone_flat_and_paper_x4"
+
+
+def test_two_terrain_clone_walks_flat_ground_and_crosses_paper_x4_in_native_mujoco():
+    """The shipped two-terrain clone (trained in MJX on flat and paper_x4) in the C engine: it walks flat ground
+    (128/128 when measured), where the staircase-only policy falls every time, and crosses the x4 staircase in
+    a good share of episodes (73/128 when measured)."""
+    clone = deploy.Policy.load(CLONE_BOTH)
+    flat = evaluate.evaluate_mujoco(clone, "flat", episodes=8, seed=1)
+    stairs = evaluate.evaluate_mujoco(clone, "paper_x4", episodes=16, seed=1)
+    staircase_only = evaluate.evaluate_mujoco(deploy.Policy.load(WARM_POLICY), "flat", episodes=4, seed=1)
+    assert not (flat.nonfinite.any() or stairs.nonfinite.any())
+    assert flat.success.all() and staircase_only.fell.all()
+    assert stairs.success.sum() >= 4
