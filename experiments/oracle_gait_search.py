@@ -85,8 +85,7 @@ class OracleSchedule:
         self.observes_gait_step = False  # run_episode's question to a Policy: it counts steps itself
         self.step = 0
         self.base_gait, self.period_time = policy.base_gait, policy.period_time
-        heights = (0.0,) + terrain.heights + (0.0,)
-        self.up_edges = [x for x, h0, h1 in zip(terrain.platform_edges, heights[:-1], heights[1:]) if h1 > h0]
+        self.up_edges = up_step_edges(terrain)
         self.stair_climb = stair_climb if self.up_edges else None
         self.stair_climb_at = frozenset(stair_climb_at)
         self.data = None
@@ -97,19 +96,24 @@ class OracleSchedule:
 
     def act(self, window, current_gait=None, swing_flag=1.0, gait_step=None) -> deploy.GaitCommand:
         if self.stair_climb is not None and self.step in self.stair_climb_at:
-            self.step += 1
-            self.climb_steps += 1
-            return self.policy.command(self.policy.values_to_action(self.stair_climb))
-        if self.climb_at is not None:
-            climbing = self.step in self.climb_at
+            climbing, values = True, self.stair_climb
         else:
-            x = float(self.data.qpos[0])
-            ahead = [e - x for e in self.up_edges if e - x > -0.05]
-            climbing = bool(ahead) and self.near <= ahead[0] <= self.far
+            if self.climb_at is not None:
+                climbing = self.step in self.climb_at
+            else:
+                x = float(self.data.qpos[0])
+                ahead = [e - x for e in self.up_edges if e - x > -0.05]
+                climbing = bool(ahead) and self.near <= ahead[0] <= self.far
+            values = self.climb if climbing else self.cruise
         self.step += 1
         self.climb_steps += climbing
-        values = self.climb if climbing else self.cruise
         return self.policy.command(self.policy.values_to_action(values))
+
+
+def up_step_edges(terrain: scene.TerrainConfig) -> list[float]:
+    """x (m) of the platform edges where the ground steps up; [] for flat ground."""
+    heights = (0.0,) + terrain.heights + (0.0,)
+    return [x for x, h0, h1 in zip(terrain.platform_edges, heights[:-1], heights[1:]) if h1 > h0]
 
 
 def sample_candidate(rng: np.random.Generator, default: np.ndarray) -> dict:
@@ -224,8 +228,7 @@ def step_schedule_teacher(policy: deploy.Policy, config: EnvConfig, schedule: di
     keys = ("climb", "cruise") + (("stair_climb",) if schedule.get("stair_climb") else ())
     actions = {k: policy.values_to_action(np.array([schedule[k][n] for n in names])) for k in keys}
     act = clock_schedule_policy(config.episode_steps, actions["climb"], actions["cruise"], schedule["climb_at"])
-    terrain = scene.get_terrain(config.terrain)
-    if "stair_climb" not in actions or not any(b > a for a, b in zip((0.0,) + terrain.heights, terrain.heights)):
+    if "stair_climb" not in actions or not up_step_edges(scene.get_terrain(config.terrain)):
         return act
     return clock_schedule_policy(config.episode_steps, actions["stair_climb"], act, schedule["stair_climb_at"])
 
@@ -295,6 +298,8 @@ def main(argv: list[str] | None = None) -> int:
     stair_from = json.loads(Path(args.stair_climb_from).read_text())["results"][0] if args.stair_climb_from else None
     if stair_from is not None:  # a staircase-aware result is refined around its own stair setting
         stair_from = {**stair_from, "climb": stair_from.get("stair_climb", stair_from["climb"])}
+    climb_at = None if args.climb_at is None else tuple(int(k) for k in args.climb_at.split(","))
+    stair_climb_at = tuple(int(k) for k in args.stair_climb_at.split(","))
     t0, results = time.time(), []
     for i in range(args.samples):
         candidate = perturb_candidate(rng, around, args.sigma) if around else sample_candidate(rng, default)
@@ -302,11 +307,11 @@ def main(argv: list[str] | None = None) -> int:
             prior = around.get("climb_at") if around else None
             keep = prior is not None and (args.sigma == 0 or args.keep_climb_at)
             candidate["climb_at"] = tuple(prior) if keep else sample_climb_steps(rng)
-            if args.climb_at is not None:
-                candidate["climb_at"] = tuple(int(k) for k in args.climb_at.split(","))
+            if climb_at is not None:
+                candidate["climb_at"] = climb_at
         if stair_from is not None:
             candidate["stair_climb"] = perturb_candidate(rng, stair_from, args.sigma)["climb"]
-            candidate["stair_climb_at"] = tuple(int(k) for k in args.stair_climb_at.split(","))
+            candidate["stair_climb_at"] = stair_climb_at
         results.append(evaluate_on_terrains(policy, setups, candidate, offsets))
         best = min(results, key=rank_key)
         print(f"[{i + 1}/{args.samples}] crossed {_crossings(results[-1])}; best so far {_crossings(best)} "

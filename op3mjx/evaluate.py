@@ -19,9 +19,9 @@ mjx: `op3mjx.rollout.evaluate` on `OP3Env` with the exported weights wrapped as 
   (normaliser + MLP + tanh(loc)); the env builds the observation with its own preprocessing.
 
 Both use the training env's settings stored in policy.json (time limit, fall thresholds, reward,
-physics) with the terrain replaced and without training-time randomisation (no IMU noise/bias), and start episode i at the same x offset (uniform in
-+-start_x_noise, drawn from the seed exactly as `rollout.evaluate`'s resets draw it), so the two
-backends' episodes correspond. Reports `rollout.EvalResult.summary()` (success/fall rates, mean
+physics) with the terrain replaced and without training-time randomisation (no IMU noise/bias), and
+start episode i at the same x offset (uniform in +-start_x_noise, drawn from the seed exactly as
+`rollout.evaluate`'s resets draw it), so the two backends' episodes correspond. Reports `rollout.EvalResult.summary()` (success/fall rates, mean
 distance, return, length, acc std x/y/z, reward terms) plus per-episode outcomes; with --json one
 JSON object on the last line. --video renders the first episode offscreen (tracking camera, with the
 current gait parameters overlaid), always in native MuJoCo (with --backend mjx the video episode is
@@ -74,8 +74,8 @@ def env_config_for(policy: deploy.Policy, terrain: str | scene.TerrainConfig | N
             raise ValueError(f"scenario {chosen.name!r} walks on its own terrain {chosen.terrain!r}; "
                              f"drop --terrain {scene.get_terrain(terrain).name}")
         terrain = chosen.terrain
-    return dataclasses.replace(nominal(config), terrain=terrain or config.terrain, preprocess=policy.preprocessing,
-                               preprocess_params=pre_params, obs_clip=policy.obs_clip,
+    return dataclasses.replace(nominal(config), terrain=terrain or config.terrain,
+                               preprocess=policy.preprocessing, preprocess_params=pre_params, obs_clip=policy.obs_clip,
                                scenario=config.scenario if scenario is None else scenario)
 
 

@@ -81,8 +81,8 @@ def _run_dir_subject(path: Path) -> Subject:
         raise ValueError(f"{path} is not a readable op3mjx.train run dir: {err}") from None
     normalizer, policy_params, value = loaded.params
     zeros = jax.tree_util.tree_map(np.zeros_like, policy_params)
-    return Subject(str(path), "run_dir", evaluate.nominal(loaded.env_config), train.deterministic_policy(loaded.make_policy),
-                   loaded.params, (normalizer, zeros, value))
+    return Subject(str(path), "run_dir", evaluate.nominal(loaded.env_config),
+                   train.deterministic_policy(loaded.make_policy), loaded.params, (normalizer, zeros, value))
 
 
 def heldout_terrains(terrain: str | scene.TerrainConfig, permutations: int = HELDOUT_PERMUTATIONS,

@@ -163,7 +163,8 @@ def test_evaluation_is_nominal_for_a_randomised_policy(tmp_path):
     noisy = EnvConfig(terrain="flat", preprocess="raw",
                       randomization=RandomizationConfig(imu_noise_std=0.3, imu_bias_std=0.5))
     obs_size = OP3Env(noisy).observation_size
-    nets = ppo_networks.make_ppo_networks(obs_size, len(gait.POLICY_PARAM_NAMES), preprocess_observations_fn=running_statistics.normalize)
+    nets = ppo_networks.make_ppo_networks(obs_size, len(gait.POLICY_PARAM_NAMES),
+                                          preprocess_observations_fn=running_statistics.normalize)
     params = (running_statistics.init_state(specs.Array((obs_size,), jnp.float32)),
               nets.policy_network.init(jax.random.PRNGKey(0)), nets.value_network.init(jax.random.PRNGKey(1)))
     policy = deploy.Policy.load(export.export_policy(params, noisy, tmp_path / "policy", algo="ppo"))
