@@ -2,6 +2,7 @@
 
     python -m op3mjx.evaluate POLICY_DIR --backend mujoco|mjx --terrain NAME --episodes N
         [--scenario NAME] [--seed S] [--steps K] [--video out.mp4|out.gif] [--json]
+        [--stochastic] [--randomize [FIELD=LO,HI ...]]   (mjx)
 
 --scenario: one of `op3mjx.scenarios.SCENARIOS` (default: the training env's, `staircase`). A scenario
 with its own terrain walks on it (combining it with another --terrain is an error). The vibrating floor
@@ -26,6 +27,11 @@ distance, return, length, acc std x/y/z, reward terms) plus per-episode outcomes
 JSON object on the last line. --video renders the first episode offscreen (tracking camera, with the
 current gait parameters overlaid), always in native MuJoCo (with --backend mjx the video episode is
 a native replay of episode 0, marked "video_backend": "mujoco").
+
+Two mjx-only departures from that, to see what training sees: --stochastic samples each action from the
+policy's tanh-normal distribution (as exploration does) instead of tanh(loc); --randomize runs each episode
+in its own randomised robot (friction, masses, servo gains, platform heights; IMU noise and bias) with the
+ranges the policy trained with (`op3mjx.randomize`'s defaults if none), FIELD=VALUE changing a range.
 """
 
 from __future__ import annotations
@@ -36,7 +42,8 @@ import json
 import math
 import sys
 import time
-from typing import Callable
+import typing
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -46,6 +53,7 @@ import numpy as np
 from op3mjx import deploy, gait, preprocess, scenarios, scene
 from op3mjx.env import ACC_SENSOR, REWARD_TERMS, WINDOW, EnvConfig, OP3Env
 from op3mjx.export import env_config_from_dict
+from op3mjx.randomize import RandomizationConfig, make_randomization_fn
 from op3mjx.rollout import EvalResult, evaluate as mjx_evaluate
 
 BACKENDS = ("mujoco", "mjx")
@@ -123,28 +131,32 @@ _JAX_ACTIVATIONS = {
 }
 
 
-def jax_policy_apply(policy: deploy.Policy) -> tuple[Callable, tuple]:
+def jax_policy_apply(policy: deploy.Policy, stochastic: bool = False) -> tuple[Callable, tuple]:
     """(`apply(params, obs, key) -> action`, params): the exported normaliser + MLP + tanh(loc) in jax.numpy
-    (float32) with its weights as an argument; params = (mean, std, [(kernel, bias), ...])."""
+    (float32) with its weights as an argument; params = (mean, std, [(kernel, bias), ...]). `stochastic`:
+    a sample tanh(loc + scale * N(0, 1)), scale = softplus(raw) + 0.001, as training explores."""
     act, size = _JAX_ACTIVATIONS[policy.activation], policy.action_size
 
     def apply(params, obs, key):
-        del key
         mean, std, layers = params
         h = (obs - mean) / std
         for i, (kernel, bias) in enumerate(layers):
             h = h @ kernel + bias
             if i < len(layers) - 1:
                 h = act(h)
-        return jnp.tanh(h[..., :size])
+        loc = h[..., :size]
+        if stochastic:
+            scale = jax.nn.softplus(h[..., size:]) + 0.001
+            loc = loc + scale * jax.random.normal(key, loc.shape, loc.dtype)
+        return jnp.tanh(loc)
 
     layers = [(jnp.asarray(k, jnp.float32), jnp.asarray(b, jnp.float32)) for k, b in policy.layers]
     return apply, (jnp.asarray(policy.mean, jnp.float32), jnp.asarray(policy.std, jnp.float32), layers)
 
 
-def jax_policy_fn(policy: deploy.Policy) -> Callable:
+def jax_policy_fn(policy: deploy.Policy, stochastic: bool = False) -> Callable:
     """`fn(obs, key) -> action`: `jax_policy_apply` with the policy's weights bound."""
-    apply, params = jax_policy_apply(policy)
+    apply, params = jax_policy_apply(policy, stochastic)
     return lambda obs, key: apply(params, obs, key)
 
 
@@ -336,17 +348,40 @@ def _overlay_updater(recorder, policy: deploy.Policy, config: EnvConfig, num_ste
 
 
 # ----- MJX -----
+def training_randomization(policy: deploy.Policy, overrides: Sequence[str] = ()) -> RandomizationConfig:
+    """The randomisation ranges the policy trained with (policy.json env.randomization; `op3mjx.randomize`'s
+    defaults if it trained without), with `overrides` ("field=value", as train's
+    `--set env.randomization.<field>=value`) applied. ValueError on an unknown field or bad value."""
+    from op3mjx import train  # its `convert` parses command-line values by type
+    stored = env_config_from_dict(dict(policy.spec["env"])).randomization if policy.spec.get("env") else None
+    base, hints = stored or RandomizationConfig(), typing.get_type_hints(RandomizationConfig)
+    changes = {}
+    for item in overrides:
+        name, sep, value = item.partition("=")
+        if not sep or name not in hints:
+            raise ValueError(f"--randomize takes FIELD=VALUE with FIELD one of {', '.join(hints)}; got {item!r}")
+        changes[name] = train.convert(value, hints[name], f"randomization.{name}")  # a ValueError if bad
+    return dataclasses.replace(base, **changes)
+
+
 def evaluate_mjx(policy: deploy.Policy, terrain: str, episodes: int = 1, seed: int = 0,
                  num_steps: int | None = None, config: EnvConfig | None = None,
-                 record_episodes: int = 0) -> EvalResult:
-    """`episodes` parallel episodes in MJX through `op3mjx.rollout.evaluate`."""
+                 record_episodes: int = 0, stochastic: bool = False,
+                 randomization: RandomizationConfig | None = None) -> EvalResult:
+    """`episodes` parallel episodes in MJX through `op3mjx.rollout.evaluate`. `stochastic`: sampled actions
+    (`jax_policy_apply`); `randomization`: each episode in its own randomised robot/terrain and IMU (the
+    training-time domain randomisation), drawn from the seed."""
     config = config or env_config_for(policy, terrain)
+    if randomization is not None:
+        config = dataclasses.replace(config, randomization=randomization)
     check_matches_env(policy, config)
     env = OP3Env(config)
     if env.observation_size != policy.obs_size:
         raise ValueError(f"env observation size {env.observation_size} != policy's {policy.obs_size}")
-    return mjx_evaluate(env, jax_policy_fn(policy), num_episodes=episodes, seed=seed,
-                        record_episodes=record_episodes, num_steps=num_steps)
+    randomization_fn = (make_randomization_fn(env.mj_model, randomization)
+                        if randomization is not None and randomization.randomizes_model else None)
+    return mjx_evaluate(env, jax_policy_fn(policy, stochastic), num_episodes=episodes, seed=seed,
+                        record_episodes=record_episodes, num_steps=num_steps, randomization_fn=randomization_fn)
 
 
 # ----- CLI -----
@@ -362,6 +397,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--steps", type=int, default=None,
                         help="gait steps per episode (default: the env's time limit)")
+    parser.add_argument("--stochastic", action="store_true",
+                        help="mjx: sample actions from the policy's distribution, as training explores")
+    parser.add_argument("--randomize", nargs="*", default=None, metavar="FIELD=VALUE",
+                        help="mjx: each episode in its own randomised robot (the policy's training ranges, or "
+                             "op3mjx.randomize's defaults; FIELD=VALUE changes one, e.g. platform_height_scale=0.5,1.5)")
     parser.add_argument("--video", default=None, help="render the first episode to this .mp4 / .gif")
     parser.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     args = parser.parse_args(argv)
@@ -371,8 +411,11 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--episodes must be >= 1")
         if args.steps is not None and args.steps < 1:
             raise ValueError("--steps must be >= 1")
+        if args.backend == "mujoco" and (args.stochastic or args.randomize is not None):
+            raise ValueError("--stochastic and --randomize need --backend mjx")
         policy = deploy.Policy.load(args.policy_dir)
         config = env_config_for(policy, args.terrain, args.scenario)
+        randomization = None if args.randomize is None else training_randomization(policy, args.randomize)
         recorder = None
         if args.video:
             from op3mjx import video
@@ -380,7 +423,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.backend == "mujoco":
             result = evaluate_mujoco(policy, config.terrain, args.episodes, args.seed, args.steps, recorder, config)
         else:
-            result = evaluate_mjx(policy, config.terrain, args.episodes, args.seed, args.steps, config)
+            result = evaluate_mjx(policy, config.terrain, args.episodes, args.seed, args.steps, config,
+                                  stochastic=args.stochastic, randomization=randomization)
             if recorder is not None:  # native replay of episode 0 (same start offset)
                 evaluate_mujoco(policy, config.terrain, 1, args.seed, args.steps, recorder, config,
                                 offsets=start_offsets(config, args.episodes, args.seed)[:1])
@@ -390,7 +434,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     out = {"backend": args.backend, "terrain": config.terrain, "scenario": scenarios.get_scenario(config.scenario).name,
-           "policy_dir": str(args.policy_dir),
+           "policy_dir": str(args.policy_dir), "stochastic": args.stochastic,
+           "randomization": None if randomization is None else dataclasses.asdict(randomization),
            "seed": args.seed, **result.summary(),
            "per_episode": {
                "start_x_m": [float(x) for x in start_offsets(config, args.episodes, args.seed)],

@@ -7,6 +7,8 @@ functions (which return `(action, extras)`) are accepted as they are. With `para
 with `sys` the episodes run in that model (same structure as `env.sys`, e.g. other platform heights)
 instead of the env's: one compile then serves every weight set and every such model (the robustness
 report evaluates the trained policy and the default gait, as zeroed weights, on several terrains so).
+With `randomization_fn` (`op3mjx.randomize.make_randomization_fn`), episode i runs in its own randomised
+copy of that model, drawn from the seed, as in training with domain randomisation.
 """
 
 from __future__ import annotations
@@ -96,11 +98,11 @@ def zero_policy(obs: jax.Array, key: jax.Array) -> jax.Array:
 
 def evaluate(env: OP3Env, policy: Callable, num_episodes: int = 16, seed: int = 0,
              record_episodes: int = 0, num_steps: int | None = None, params: Any = None,
-             sys: Any = None) -> EvalResult:
+             sys: Any = None, randomization_fn: Callable | None = None) -> EvalResult:
     """Runs `num_episodes` episodes in parallel for `num_steps` (default: the env's time limit).
 
     Episodes that end keep stepping but are masked out, so every outcome is that of the first episode.
-    `params` / `sys`: see the module docstring.
+    `params` / `sys` / `randomization_fn`: see the module docstring.
     """
     if num_episodes < 1 or record_episodes < 0:
         raise ValueError("num_episodes must be >= 1 and record_episodes >= 0")
@@ -108,7 +110,7 @@ def evaluate(env: OP3Env, policy: Callable, num_episodes: int = 16, seed: int = 
     record_episodes = min(record_episodes, num_episodes)
     out = _run(jax.random.PRNGKey(seed), params, env.sys if sys is None else sys, env=env,
                act=_action_fn(policy, params is not None), num_episodes=num_episodes,
-               num_steps=num_steps, record_episodes=record_episodes)
+               num_steps=num_steps, record_episodes=record_episodes, randomization_fn=randomization_fn)
     returns, length, sums, records = jax.device_get(out)
     terms = {k: sums[k] for k in REWARD_TERMS}
     extra = {k: np.asarray(sums[k]) for k in sums if k not in METRIC_NAMES and k in env.metric_names}
@@ -120,29 +122,43 @@ def evaluate(env: OP3Env, policy: Callable, num_episodes: int = 16, seed: int = 
     )
 
 
-@functools.partial(jax.jit, static_argnames=("env", "act", "num_episodes", "num_steps", "record_episodes"))
-def _run(key, params, sys, *, env, act, num_episodes, num_steps, record_episodes):
-    """The batched episodes; `sys` replaces env.sys while tracing (as brax's domain-randomisation wrapper)."""
-    saved, env.sys = env.sys, sys
-    try:
-        reset_key, act_key = jax.random.split(key)
-        state = jax.vmap(env.reset)(jax.random.split(reset_key, num_episodes))
-        sums = {k: jnp.zeros(num_episodes) for k in state.metrics}
-        carry0 = (state, jnp.ones(num_episodes), jnp.zeros(num_episodes), jnp.zeros(num_episodes), sums)
+def _in_model(env: OP3Env, fn: Callable) -> Callable:
+    """`fn(sys, *args)`: env method `fn` run with `sys` as env.sys while tracing (brax's randomisation wrapper)."""
+    def call(sys, *args):
+        saved, env.sys = env.sys, sys
+        try:
+            return fn(*args)
+        finally:
+            env.sys = saved
+    return call
 
-        def one_step(carry, step_key):
-            state, active, returns, length, sums = carry
-            actions = jax.vmap(act, in_axes=(None, 0, 0))(params, state.obs, jax.random.split(step_key, num_episodes))
-            nxt = jax.vmap(env.step)(state, actions)
-            returns = returns + active * nxt.reward
-            length = length + active
-            sums = {k: sums[k] + active * nxt.metrics[k] for k in sums}
-            record = {"acc": nxt.info["acc_window"][:record_episodes], "gait": nxt.info["gait"][:record_episodes],
-                      "x": nxt.pipeline_state.qpos[:record_episodes, 0], "active": active[:record_episodes]}
-            active = active * (1.0 - nxt.done)
-            return (nxt, active, returns, length, sums), record
 
-        (_, _, returns, length, sums), records = jax.lax.scan(one_step, carry0, jax.random.split(act_key, num_steps))
-        return returns, length, sums, records
-    finally:
-        env.sys = saved
+@functools.partial(jax.jit, static_argnames=("env", "act", "num_episodes", "num_steps", "record_episodes",
+                                             "randomization_fn"))
+def _run(key, params, sys, *, env, act, num_episodes, num_steps, record_episodes, randomization_fn):
+    """The batched episodes in model `sys`, or in per-episode models drawn by `randomization_fn`."""
+    reset_key, act_key = jax.random.split(key)
+    if randomization_fn is None:
+        sys_axes = None
+    else:
+        sys, sys_axes = randomization_fn(sys, jax.random.split(jax.random.fold_in(reset_key, 1), num_episodes))
+    reset = jax.vmap(_in_model(env, env.reset), in_axes=(sys_axes, 0))
+    step = jax.vmap(_in_model(env, env.step), in_axes=(sys_axes, 0, 0))
+    state = reset(sys, jax.random.split(reset_key, num_episodes))
+    sums = {k: jnp.zeros(num_episodes) for k in state.metrics}
+    carry0 = (state, jnp.ones(num_episodes), jnp.zeros(num_episodes), jnp.zeros(num_episodes), sums)
+
+    def one_step(carry, step_key):
+        state, active, returns, length, sums = carry
+        actions = jax.vmap(act, in_axes=(None, 0, 0))(params, state.obs, jax.random.split(step_key, num_episodes))
+        nxt = step(sys, state, actions)
+        returns = returns + active * nxt.reward
+        length = length + active
+        sums = {k: sums[k] + active * nxt.metrics[k] for k in sums}
+        record = {"acc": nxt.info["acc_window"][:record_episodes], "gait": nxt.info["gait"][:record_episodes],
+                  "x": nxt.pipeline_state.qpos[:record_episodes, 0], "active": active[:record_episodes]}
+        active = active * (1.0 - nxt.done)
+        return (nxt, active, returns, length, sums), record
+
+    (_, _, returns, length, sums), records = jax.lax.scan(one_step, carry0, jax.random.split(act_key, num_steps))
+    return returns, length, sums, records

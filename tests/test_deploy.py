@@ -1,6 +1,7 @@
 """Deployment: export folder round trip, NumPy runtime == JAX policy, no-jax import, bad folders,
 closed-loop evaluation in native MuJoCo (and one tiny MJX run), evaluate CLI, video."""
 
+import dataclasses
 import json
 import os
 import shutil
@@ -10,6 +11,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 from brax.training.acme import running_statistics, specs
@@ -17,6 +19,7 @@ from brax.training.agents.ppo import networks as ppo_networks
 
 from op3mjx import deploy, evaluate, export, gait, preprocess, walking_param
 from op3mjx.env import EnvConfig, OP3Env
+from op3mjx.randomize import RandomizationConfig
 
 REPO = Path(__file__).resolve().parent.parent
 ACTION_SIZE = len(gait.POLICY_PARAM_NAMES)
@@ -444,6 +447,56 @@ def test_mjx_backend_matches_native(zero_policy_dir):
     np.testing.assert_allclose(mjx.records["x"], native.records["x"], atol=5e-3)
     assert not mjx.fell.any()
     np.testing.assert_allclose(mjx.acc_std, native.acc_std, rtol=0.5)
+
+
+def test_stochastic_actions_follow_the_exported_distribution(exported):
+    """--stochastic samples tanh(loc + scale * N(0, 1)) with scale = softplus(raw) + 0.001; default tanh(loc)."""
+    env, _, _, path = exported["raw"]
+    policy = deploy.Policy.load(path)
+    obs = jnp.asarray(np.random.default_rng(3).normal(size=env.observation_size), jnp.float32)
+    out = policy.network_output(np.asarray(obs))
+    loc, scale = out[:ACTION_SIZE], np.logaddexp(out[ACTION_SIZE:], 0.0) + 0.001
+    keys = jax.random.split(jax.random.PRNGKey(0), 20000)
+    samples = np.asarray(jax.vmap(evaluate.jax_policy_fn(policy, stochastic=True), in_axes=(None, 0))(obs, keys))
+    # quantiles survive the monotone tanh: the -1, 0, +1 sigma points of the pre-tanh normal
+    sigma_points = np.tanh(loc + np.array([[-1.0], [0.0], [1.0]]) * scale)
+    np.testing.assert_allclose(np.quantile(samples, [0.1587, 0.5, 0.8413], axis=0), sigma_points, atol=0.02)
+    assert np.all(samples.std(0) > 0.0)
+    np.testing.assert_allclose(evaluate.jax_policy_fn(policy)(obs, keys[0]), np.tanh(loc), atol=1e-5)
+
+
+def test_randomized_mjx_evaluation_runs_each_episode_in_its_drawn_model(zero_policy_dir):
+    """--randomize: with a one-point range (servo kp x 0.5) the episodes move exactly as in that model, which
+    differs from the nominal one."""
+    from op3mjx import rollout
+    policy = deploy.Policy.load(zero_policy_dir)
+    weak = RandomizationConfig(friction=None, mass_scale=(1, 1), kp_scale=(0.5, 0.5), damping_scale=(1, 1),
+                                         platform_height_scale=(1, 1), imu_noise_std=0.0, imu_bias_std=0.0)
+    drawn = evaluate.evaluate_mjx(policy, "flat", episodes=2, seed=1, num_steps=2, record_episodes=2,
+                                  randomization=weak)
+    env = OP3Env(evaluate.env_config_for(policy, "flat"))
+    act = np.flatnonzero(env.mj_model.actuator_biastype == mujoco.mjtBias.mjBIAS_AFFINE)  # the position servos
+    sys_weak = env.sys.tree_replace({"actuator_gainprm": env.sys.actuator_gainprm.at[act, 0].multiply(0.5),
+                                     "actuator_biasprm": env.sys.actuator_biasprm.at[act, 1].multiply(0.5)})
+    fn = evaluate.jax_policy_fn(policy)
+    expected = rollout.evaluate(env, fn, num_episodes=2, seed=1, num_steps=2, record_episodes=2, sys=sys_weak)
+    nominal = rollout.evaluate(env, fn, num_episodes=2, seed=1, num_steps=2, record_episodes=2)
+    np.testing.assert_allclose(drawn.records["x"], expected.records["x"], atol=1e-6)
+    np.testing.assert_allclose(drawn.records["acc"], expected.records["acc"], atol=1e-3)
+    assert np.abs(drawn.records["acc"] - nominal.records["acc"]).max() > 0.5  # m/s^2: weaker servos move otherwise
+
+
+def test_evaluate_cli_rejects_bad_stochastic_or_randomize(zero_policy_dir, capsys):
+    assert evaluate.main([str(zero_policy_dir), "--backend", "mujoco", "--stochastic"]) == 2
+    assert "need --backend mjx" in capsys.readouterr().err
+    assert evaluate.main([str(zero_policy_dir), "--backend", "mjx", "--randomize", "gravity=1,2"]) == 2
+    assert "FIELD one of" in capsys.readouterr().err
+    assert evaluate.main([str(zero_policy_dir), "--backend", "mjx", "--randomize", "kp_scale=1.2,0.8"]) == 2
+    assert "kp_scale" in capsys.readouterr().err
+    policy = deploy.Policy.load(zero_policy_dir)
+    assert evaluate.training_randomization(policy) == RandomizationConfig()  # trained without: the defaults
+    changed = evaluate.training_randomization(policy, ["platform_height_scale=0.05,1.25"])
+    assert changed == dataclasses.replace(RandomizationConfig(), platform_height_scale=(0.05, 1.25))
 
 
 COMMITTED_POLICY = REPO / "assets" / "policies" / "ppo_paper_x4"
