@@ -150,6 +150,8 @@ class RunConfig:
       `paper_x4`) or fine-tuning in a scenario. Same network and observation size required; optimiser state
       and step count start fresh. A resumed run continues from its checkpoint instead. Not for ppo_brax;
       not part of the run's identity.
+    init_std: with init_from, the exploration std (pre-tanh) the warm-started policy starts with, the same in
+      every state (`with_exploration_std`); None keeps the one it had. Not part of the run's identity.
     """
 
     algo: str
@@ -172,6 +174,7 @@ class RunConfig:
     randomize: bool = False  # per-env domain randomisation (op3mjx.randomize), default ranges
     time_budget_s: float | None = None  # stop training after this wall-clock (s, compile included); not ppo_brax
     init_from: str | None = None  # warm start from this finished run dir's params; not ppo_brax
+    init_std: float | None = None  # with init_from: its starting exploration std (pre-tanh)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -465,6 +468,11 @@ def validate(config: RunConfig) -> Plan:
         if algo not in LOOP_ALGOS:
             raise RunConfigError(f"--init-from needs one of our training loops ({', '.join(LOOP_ALGOS)}), "
                                  f"not {algo}")
+    if cfg.init_std is not None:
+        if cfg.init_from is None:
+            raise RunConfigError("init_std (--init-std) needs --init-from (a fresh policy's std is a network setting)")
+        if not isinstance(cfg.init_std, numbers.Real) or not 0.001 < cfg.init_std < 100:
+            raise RunConfigError(f"init_std (--init-std) must be a number in (0.001, 100), got {cfg.init_std!r}")
 
     # algorithm hyperparameters
     config_cls = ALGORITHMS[algo].config_cls
@@ -707,6 +715,8 @@ def to_argv(config: RunConfig) -> list[str]:
         argv += ["--time-budget", repr(float(c.time_budget_s))]
     if c.init_from is not None:
         argv += ["--init-from", str(c.init_from)]
+    if c.init_std is not None:
+        argv += ["--init-std", repr(float(c.init_std))]
     if c.resume:
         argv.append("--resume")
     return argv
@@ -810,6 +820,21 @@ class LoadedRun:
     observation_size: int
     action_size: int
     info: dict  # policy.json
+
+
+def with_exploration_std(params: tuple, std: float) -> tuple:
+    """(normalizer, policy, value) params whose tanh-normal policy has pre-tanh std `std` in every state:
+    the last layer's scale half (outputs A..2A, brax's softplus(raw) + 0.001) gets zero weights and the
+    bias softplus^-1(std - 0.001); the means (loc) and the value network are unchanged."""
+    import jax.numpy as jnp
+    normalizer, policy, value = params
+    layers = policy["params"]
+    last = max(layers, key=lambda name: int(name.rsplit("_", 1)[1]))
+    kernel, bias = jnp.asarray(layers[last]["kernel"]), jnp.asarray(layers[last]["bias"])
+    size = bias.shape[0] // 2
+    raw = float(np.log(np.expm1(std - 0.001)))
+    head = {"kernel": kernel.at[:, size:].set(0.0), "bias": bias.at[size:].set(raw)}
+    return normalizer, {**policy, "params": {**layers, last: head}}, value
 
 
 def load_run(run_dir: str | os.PathLike) -> LoadedRun:
@@ -1151,7 +1176,9 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
                       time_budget_s=cfg.time_budget_s)
         if cfg.init_from is not None and not resuming:
             kwargs["init_params"] = load_run(cfg.init_from).params
-            _log(f"warm start from {cfg.init_from}")
+            if cfg.init_std is not None:
+                kwargs["init_params"] = with_exploration_std(kwargs["init_params"], cfg.init_std)
+            _log(f"warm start from {cfg.init_from}" + ("" if cfg.init_std is None else f", exploration std {cfg.init_std}"))
     else:
         if cfg.checkpoint_every is not None:
             _log("ppo_brax does not checkpoint (no exact resume): --checkpoint-every is ignored")
@@ -1276,6 +1303,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init-from", default=None, metavar="RUN_DIR",
                    help="start from the trained params of this finished run (same network and observation "
                         "size; e.g. a curriculum stage); not for ppo_brax")
+    p.add_argument("--init-std", type=float, default=None, metavar="STD",
+                   help="with --init-from: start exploring with this pre-tanh action std in every state "
+                        "(default: the warm start's own)")
     p.add_argument("--randomize", action="store_true",
                    help="per-env domain randomisation (op3mjx.randomize; ranges: --set env.randomization.<field>)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -1302,7 +1332,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
                      episode_steps=args.episode_steps, eval_episodes=args.eval_episodes,
                      checkpoint_every=args.checkpoint_every, num_evals=args.num_evals,
                      train_eval_envs=args.train_eval_envs, eval_seed=args.eval_seed, randomize=args.randomize,
-                     time_budget_s=args.time_budget, init_from=args.init_from)
+                     time_budget_s=args.time_budget, init_from=args.init_from, init_std=args.init_std)
 
 
 def main(argv: list[str] | None = None) -> int:

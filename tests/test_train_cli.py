@@ -484,6 +484,33 @@ def test_init_from_warm_starts_and_refuses_params_that_do_not_fit(tiny_run, tmp_
     refused(["--init-from", tiny_run, "--algo", "ppo_brax"], r"--init-from needs one of our training loops")
 
 
+def test_init_std_sets_the_warm_start_exploration_std(tiny_run, tmp_path, capsys):
+    """--init-std: brax's tanh-normal of the warm start has that std in every state, the same means and the
+    same value network; without --init-from, or out of range, it is refused."""
+    run = train.load_run(tiny_run)
+    nets = train.build_networks(run.network, run.observation_size, run.action_size)
+    obs = jnp.asarray(np.random.default_rng(1).normal(size=(7, run.observation_size)) * 3, jnp.float32)
+    changed = train.with_exploration_std(run.params, 0.05)
+
+    def dist(params):
+        return nets.parametric_action_distribution.create_dist(nets.policy_network.apply(params[0], params[1], obs))
+    before, after = dist(run.params), dist(changed)
+    np.testing.assert_allclose(np.asarray(after.loc), np.asarray(before.loc), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(after.scale), 0.05, rtol=1e-5)
+    assert not np.allclose(np.asarray(before.scale), 0.05, rtol=0.2)  # it did change
+    for x, y in zip(jax.tree_util.tree_leaves(run.params[2]), jax.tree_util.tree_leaves(changed[2])):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    for extra, message in ((["--init-std", "0.1"], r"--init-std\) needs --init-from"),
+                           (["--init-from", tiny_run, "--init-std", "0"], r"must be a number in")):
+        rc = train.main([str(x) for x in TINY + ["--out", tmp_path / "refused", *extra]])
+        err = capsys.readouterr().err
+        assert rc == 2 and re.search(message, err), err
+    args = train.build_parser().parse_args([str(x) for x in TINY + ["--out", tmp_path / "a", "--init-from", tiny_run,
+                                                                    "--init-std", "0.1"]])
+    argv = train.to_argv(train.config_from_args(args))
+    assert argv[argv.index("--init-std") + 1] == "0.1"
+
+
 def test_default_gait_policy_is_the_policy_network_acting_exactly_zero():
     obs_size, action_size = 391, 6
     policy, params = train.default_gait_policy(train.NetworkConfig(), obs_size, action_size)
