@@ -538,3 +538,17 @@ def test_two_terrain_clone_walks_flat_ground_and_crosses_paper_x4_in_native_mujo
     assert not (flat.nonfinite.any() or stairs.nonfinite.any())
     assert flat.success.all() and staircase_only.fell.all()
     assert stairs.success.sum() >= 4
+
+
+PPO_BOTH = REPO / "assets" / "policies" / "ppo_flat_and_paper_x4"
+
+
+def test_randomised_ppo_from_the_clone_keeps_flat_ground_and_crosses_paper_x4_in_native_mujoco():
+    """The shipped 10 randomised PPO updates from the two-terrain clone (`--init-std 0.1`): flat ground every time
+    (128/128 when measured) and the x4 staircase more often than the clone (90/128 and 73/128 when measured; 12 and
+    9 of these 16)."""
+    policy = deploy.Policy.load(PPO_BOTH)
+    flat = evaluate.evaluate_mujoco(policy, "flat", episodes=8, seed=1)
+    stairs = evaluate.evaluate_mujoco(policy, "paper_x4", episodes=16, seed=1)
+    assert not (flat.nonfinite.any() or stairs.nonfinite.any())
+    assert flat.success.all() and stairs.success.sum() >= 9
