@@ -53,7 +53,7 @@ import numpy as np
 from op3mjx import deploy, gait, preprocess, scenarios, scene
 from op3mjx.env import ACC_SENSOR, REWARD_TERMS, WINDOW, EnvConfig, OP3Env
 from op3mjx.export import env_config_from_dict
-from op3mjx.randomize import RandomizationConfig, make_randomization_fn
+from op3mjx.randomize import RandomizationConfig
 from op3mjx.rollout import EvalResult, evaluate as mjx_evaluate
 
 BACKENDS = ("mujoco", "mjx")
@@ -378,10 +378,10 @@ def evaluate_mjx(policy: deploy.Policy, terrain: str, episodes: int = 1, seed: i
     env = OP3Env(config)
     if env.observation_size != policy.obs_size:
         raise ValueError(f"env observation size {env.observation_size} != policy's {policy.obs_size}")
-    randomization_fn = (make_randomization_fn(env.mj_model, randomization)
-                        if randomization is not None and randomization.randomizes_model else None)
+    from op3mjx import train  # the model randomiser of the env's config, as training builds it
     return mjx_evaluate(env, jax_policy_fn(policy, stochastic), num_episodes=episodes, seed=seed,
-                        record_episodes=record_episodes, num_steps=num_steps, randomization_fn=randomization_fn)
+                        record_episodes=record_episodes, num_steps=num_steps,
+                        randomization_fn=train.randomization_fn(env))
 
 
 # ----- CLI -----

@@ -116,8 +116,7 @@ def fit_warm_start(demos: Demonstrations, network: train.NetworkConfig, init_std
     normalizer = running_statistics.update(template[0], jnp.asarray(demos.obs))
     obs = jnp.asarray(demos.obs)
     pre_mean = jnp.arctanh(jnp.clip(jnp.asarray(demos.action), -ACTION_LIMIT, ACTION_LIMIT))
-    # brax's tanh-normal: std = softplus(raw) + 0.001
-    raw_std = jnp.full_like(pre_mean, float(np.log(np.expm1(max(init_std - 1e-3, 1e-6)))))
+    raw_std = jnp.full_like(pre_mean, train.raw_scale(init_std))
     ret = jnp.asarray(demos.ret)
 
     def policy_loss(p):

@@ -471,8 +471,8 @@ def validate(config: RunConfig) -> Plan:
     if cfg.init_std is not None:
         if cfg.init_from is None:
             raise RunConfigError("init_std (--init-std) needs --init-from (a fresh policy's std is a network setting)")
-        if not isinstance(cfg.init_std, numbers.Real) or not 0.001 < cfg.init_std < 100:
-            raise RunConfigError(f"init_std (--init-std) must be a number in (0.001, 100), got {cfg.init_std!r}")
+        if not isinstance(cfg.init_std, numbers.Real) or not MIN_STD < cfg.init_std < 100:
+            raise RunConfigError(f"init_std (--init-std) must be a number in ({MIN_STD}, 100), got {cfg.init_std!r}")
 
     # algorithm hyperparameters
     config_cls = ALGORITHMS[algo].config_cls
@@ -822,18 +822,25 @@ class LoadedRun:
     info: dict  # policy.json
 
 
+MIN_STD = 0.001  # brax NormalTanhDistribution: std = softplus(raw) + MIN_STD
+
+
+def raw_scale(std: float) -> float:
+    """The pre-softplus network output that gives pre-tanh std `std` (floored just above MIN_STD)."""
+    return float(np.log(np.expm1(max(std - MIN_STD, 1e-6))))
+
+
 def with_exploration_std(params: tuple, std: float) -> tuple:
     """(normalizer, policy, value) params whose tanh-normal policy has pre-tanh std `std` in every state:
-    the last layer's scale half (outputs A..2A, brax's softplus(raw) + 0.001) gets zero weights and the
-    bias softplus^-1(std - 0.001); the means (loc) and the value network are unchanged."""
+    the last layer's scale half (outputs A..2A) gets zero weights and the bias `raw_scale(std)`; the means
+    (loc) and the value network are unchanged."""
     import jax.numpy as jnp
     normalizer, policy, value = params
     layers = policy["params"]
     last = max(layers, key=lambda name: int(name.rsplit("_", 1)[1]))
     kernel, bias = jnp.asarray(layers[last]["kernel"]), jnp.asarray(layers[last]["bias"])
     size = bias.shape[0] // 2
-    raw = float(np.log(np.expm1(std - 0.001)))
-    head = {"kernel": kernel.at[:, size:].set(0.0), "bias": bias.at[size:].set(raw)}
+    head = {"kernel": kernel.at[:, size:].set(0.0), "bias": bias.at[size:].set(raw_scale(std))}
     return normalizer, {**policy, "params": {**layers, last: head}}, value
 
 

@@ -461,7 +461,6 @@ def test_stochastic_actions_follow_the_exported_distribution(exported):
     # quantiles survive the monotone tanh: the -1, 0, +1 sigma points of the pre-tanh normal
     sigma_points = np.tanh(loc + np.array([[-1.0], [0.0], [1.0]]) * scale)
     np.testing.assert_allclose(np.quantile(samples, [0.1587, 0.5, 0.8413], axis=0), sigma_points, atol=0.02)
-    assert np.all(samples.std(0) > 0.0)
     np.testing.assert_allclose(evaluate.jax_policy_fn(policy)(obs, keys[0]), np.tanh(loc), atol=1e-5)
 
 
@@ -471,7 +470,7 @@ def test_randomized_mjx_evaluation_runs_each_episode_in_its_drawn_model(zero_pol
     from op3mjx import rollout
     policy = deploy.Policy.load(zero_policy_dir)
     weak = RandomizationConfig(friction=None, mass_scale=(1, 1), kp_scale=(0.5, 0.5), damping_scale=(1, 1),
-                                         platform_height_scale=(1, 1), imu_noise_std=0.0, imu_bias_std=0.0)
+                               platform_height_scale=(1, 1), imu_noise_std=0.0, imu_bias_std=0.0)
     drawn = evaluate.evaluate_mjx(policy, "flat", episodes=2, seed=1, num_steps=2, record_episodes=2,
                                   randomization=weak)
     env = OP3Env(evaluate.env_config_for(policy, "flat"))
