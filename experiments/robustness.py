@@ -3,7 +3,7 @@ terrains (logic in `op3mjx.robustness`).
 
     python -m experiments.robustness POLICY_DIR|RUN_DIR [--scenarios vibrating,impacts ...] [--episodes N]
         [--steps K] [--seed S] [--heldout P] [--scales 0.5,1.5] [--backend mjx|mujoco] [--out DIR]
-        [--resume | --overwrite] [--note TEXT] [--jax-cache DIR]
+        [--resume | --overwrite] [--randomize [FIELD=VALUE ...]] [--note TEXT] [--jax-cache DIR]
 
 --episodes is the number of parallel episodes per case and subject (MJX batch size): 128-1024 on a GPU,
 a handful on a CPU. Writes DIR/report.md, report.json, scenarios.png, heldout.png (default DIR:
@@ -12,6 +12,8 @@ case (report.json `"complete": false` and a PARTIAL line in report.md until the 
 is cut off keeps what it evaluated, and `--resume` finishes it later (possibly on another machine: each
 row names its device) without evaluating the kept cases again; the settings must be the same. A folder
 that already holds a report is refused unless `--resume` or `--overwrite` says what to do with it.
+--randomize (MJX) runs every case in randomised robots, one per episode: the ranges the subject trained
+with (`op3mjx.randomize`'s defaults if none), FIELD=VALUE changing one (as `op3mjx.evaluate --randomize`).
 Exit code 2: bad input (unknown scenario, missing or corrupt policy folder or report, other settings).
 """
 
@@ -66,6 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
     again.add_argument("--resume", action="store_true",
                        help="keep the cases of the report already in --out and evaluate only the others")
     again.add_argument("--overwrite", action="store_true", help="replace the report already in --out")
+    p.add_argument("--randomize", nargs="*", default=None, metavar="FIELD=VALUE",
+                   help="each episode in its own randomised robot (the subject's training ranges or "
+                        "op3mjx.randomize's defaults; FIELD=VALUE changes one, e.g. kp_scale=0.9,1.1)")
     p.add_argument("--note", default="", help="a line written at the top of report.md")
     p.add_argument("--jax-cache", default=os.path.join("~", ".cache", "op3mjx", "jax_cache"),
                    help="persistent XLA compilation cache ('' to disable)")
@@ -79,20 +84,22 @@ def main(argv: list[str] | None = None) -> int:
     if args.jax_cache:
         jax.config.update("jax_compilation_cache_dir", os.path.expanduser(args.jax_cache))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    from op3mjx import robustness, scenarios
+    from op3mjx import evaluate, robustness, scenarios
     try:
         names = _split(args.scenarios) or list(scenarios.SCENARIOS)
         for name in names:
             scenarios.get_scenario(name)
         scales = [float(s) for s in args.scales.split(",") if s]
         subject = robustness.load_subject(args.subject)
+        randomization = (None if args.randomize is None
+                         else evaluate.randomization_with(subject.trained_randomization, args.randomize))
         out = Path(args.out or Path("results") / f"robustness_{Path(args.subject).resolve().name}")
         previous = _existing_report(out, args.resume, args.overwrite)
         report = robustness.run(subject, names, episodes=args.episodes, seed=args.seed, steps=args.steps,
                                 heldout=args.heldout, scales=scales, backend=args.backend,
                                 log=lambda m: print(f"[robustness] {m}", file=sys.stderr, flush=True),
                                 on_row=lambda partial: robustness.write(partial, out, args.note),
-                                previous=previous)
+                                previous=previous, randomization=randomization)
     except (ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -350,10 +350,15 @@ def _overlay_updater(recorder, policy: deploy.Policy, config: EnvConfig, num_ste
 # ----- MJX -----
 def training_randomization(policy: deploy.Policy, overrides: Sequence[str] = ()) -> RandomizationConfig:
     """The randomisation ranges the policy trained with (policy.json env.randomization; `op3mjx.randomize`'s
-    defaults if it trained without), with `overrides` ("field=value", as train's
+    defaults if it trained without), with `overrides` applied (`randomization_with`)."""
+    stored = env_config_from_dict(dict(policy.spec["env"])).randomization if policy.spec.get("env") else None
+    return randomization_with(stored, overrides)
+
+
+def randomization_with(stored: RandomizationConfig | None, overrides: Sequence[str] = ()) -> RandomizationConfig:
+    """`stored` (None: `op3mjx.randomize`'s defaults) with `overrides` ("field=value", as train's
     `--set env.randomization.<field>=value`) applied. ValueError on an unknown field or bad value."""
     from op3mjx import train  # its `convert` parses command-line values by type
-    stored = env_config_from_dict(dict(policy.spec["env"])).randomization if policy.spec.get("env") else None
     base, hints = stored or RandomizationConfig(), typing.get_type_hints(RandomizationConfig)
     changes = {}
     for item in overrides:

@@ -14,6 +14,10 @@ Per case: success rate (crossed the finish line), no-fall rate (no fall, no non-
 counts as no fall, which is what the turn scenarios measure), mean distance walked along the course (m),
 trunk acceleration std per axis over the episode (m/s^2), and for the ball scenarios the mean impulse the
 balls delivered (N s).
+
+Randomised robot (`randomization`, MJX only): every case runs each episode in its own robot, terrain and IMU
+drawn by `op3mjx.randomize` (the training-time domain randomisation), the same draws for the policy and the
+default gait (same seed); without it the robot is the nominal one.
 """
 
 from __future__ import annotations
@@ -48,6 +52,7 @@ class Subject:
     params: Any
     default_params: Any
     deploy_policy: Any = None  # op3mjx.deploy.Policy (policy folders: the native backend)
+    trained_randomization: Any = None  # op3mjx.randomize.RandomizationConfig it trained with, or None
 
 
 def _zero_last_layer(layers):
@@ -69,7 +74,9 @@ def _policy_dir_subject(path: Path) -> Subject:
     policy = deploy.Policy.load(path)  # FileNotFoundError / PolicyFormatError (a ValueError)
     apply, params = evaluate.jax_policy_apply(policy)
     default = (params[0], params[1], _zero_last_layer(params[2]))
-    return Subject(str(path), "policy_dir", evaluate.env_config_for(policy), apply, params, default, policy)
+    stored = policy.spec.get("env") or {}
+    trained = evaluate.env_config_from_dict(dict(stored)).randomization if stored else None
+    return Subject(str(path), "policy_dir", evaluate.env_config_for(policy), apply, params, default, policy, trained)
 
 
 def _run_dir_subject(path: Path) -> Subject:
@@ -82,7 +89,8 @@ def _run_dir_subject(path: Path) -> Subject:
     normalizer, policy_params, value = loaded.params
     zeros = jax.tree_util.tree_map(np.zeros_like, policy_params)
     return Subject(str(path), "run_dir", evaluate.nominal(loaded.env_config),
-                   train.deterministic_policy(loaded.make_policy), loaded.params, (normalizer, zeros, value))
+                   train.deterministic_policy(loaded.make_policy), loaded.params, (normalizer, zeros, value),
+                   trained_randomization=loaded.env_config.randomization)
 
 
 def heldout_terrains(terrain: str | scene.TerrainConfig, permutations: int = HELDOUT_PERMUTATIONS,
@@ -118,13 +126,16 @@ def _summary(result) -> dict:
 
 def _mjx_case(subject: Subject, config, episodes: int, seed: int, steps: int | None,
               systems: Sequence[Any] = (None,)) -> list[tuple[dict, dict]]:
-    """[(policy summary, default summary)] for each model in `systems` (None: the env's own)."""
-    from op3mjx import rollout
+    """[(policy summary, default summary)] for each model in `systems` (None: the env's own), each episode in
+    its own randomised model if `config.randomization` randomises the model."""
+    from op3mjx import rollout, train
     from op3mjx.env import OP3Env
     env = OP3Env(config)
+    randomize = train.randomization_fn(env)
     out = []
     for sys in systems:
-        pair = tuple(_summary(rollout.evaluate(env, subject.act, episodes, seed, num_steps=steps, params=p, sys=sys))
+        pair = tuple(_summary(rollout.evaluate(env, subject.act, episodes, seed, num_steps=steps, params=p, sys=sys,
+                                               randomization_fn=randomize))
                      for p in (subject.params, subject.default_params))
         out.append(pair)
     return out
@@ -140,14 +151,14 @@ def _mujoco_case(subject: Subject, config, episodes: int, seed: int, steps: int 
                  for p in (subject.deploy_policy, default))
 
 
-RESUME_KEYS = ("format", "subject", "training_terrain", "backend", "episodes", "seed", "steps")
+RESUME_KEYS = ("format", "subject", "training_terrain", "backend", "episodes", "seed", "steps", "randomization")
 
 
 def resumable_rows(previous: dict, report_head: dict) -> list[dict]:
     """The rows of an earlier (partial) report that a run with `report_head`'s settings may reuse.
 
     Raises ValueError when the earlier report was made with other settings (subject, backend, episodes,
-    seed, steps): its rows would not be comparable."""
+    seed, steps, randomisation): its rows would not be comparable."""
     differ = [f"{k}: {previous.get(k)!r} there, {report_head[k]!r} now" for k in RESUME_KEYS
               if previous.get(k) != report_head[k]]
     if differ:
@@ -159,19 +170,23 @@ def resumable_rows(previous: dict, report_head: dict) -> list[dict]:
 def run(subject: Subject, scenario_names: Sequence[str], episodes: int = 128, seed: int = 0,
         steps: int | None = None, heldout: int = HELDOUT_PERMUTATIONS, scales: Sequence[float] = HELDOUT_SCALES,
         backend: str = "mjx", log: Callable[[str], None] = print,
-        on_row: Callable[[dict], None] | None = None, previous: dict | None = None) -> dict:
+        on_row: Callable[[dict], None] | None = None, previous: dict | None = None,
+        randomization: Any = None) -> dict:
     """Evaluates `subject` and its default gait on each scenario and the held-out terrains; returns the report.
 
     `on_row(report)`, if given, gets the report so far (``complete`` False) after every finished case, so a
     caller can save it before a long run ends (or is cut off). `previous`: an earlier report of the same
     settings (`resumable_rows`); its cases are kept, not evaluated again, so a long report can be finished
-    over several (possibly different) machines; each row names the device it ran on."""
+    over several (possibly different) machines; each row names the device it ran on. `randomization`: an
+    `op3mjx.randomize.RandomizationConfig`, every case in randomised robots (module docstring; MJX only)."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
+    if randomization is not None and backend != "mjx":
+        raise ValueError("a randomised robot (--randomize) needs --backend mjx")
     if episodes < 1 or (steps is not None and steps < 1):
         raise ValueError("episodes and steps must be >= 1")
     chosen = [scenarios.get_scenario(n) for n in scenario_names]
-    base = subject.env_config
+    base = dataclasses.replace(subject.env_config, randomization=randomization)
     training_terrain = scene.get_terrain(base.terrain)
     terrains = heldout_terrains(training_terrain, heldout, scales)
     wanted = [sc.name for sc in chosen] + [t.name for t in terrains]
@@ -181,7 +196,8 @@ def run(subject: Subject, scenario_names: Sequence[str], episodes: int = 128, se
                    else f"{device.platform}: {device.device_kind}")
     head = {"format": "op3mjx.robustness/1", "subject": subject.path, "subject_kind": subject.kind,
             "training_terrain": training_terrain.name, "backend": backend, "episodes": episodes, "seed": seed,
-            "steps": steps or base.episode_steps}
+            "steps": steps or base.episode_steps,
+            "randomization": None if randomization is None else run_io.jsonable(dataclasses.asdict(randomization))}
     rows = [] if previous is None else [r for r in resumable_rows(previous, head) if r["case"] in wanted]
     for r in rows:
         r.setdefault("device", previous.get("device"))
@@ -257,6 +273,14 @@ def _verdict(row: dict) -> str:
     return "mixed"
 
 
+def _range_text(value) -> str:
+    if value is None:
+        return "off"
+    if isinstance(value, (list, tuple)):
+        return f"{value[0]:g}-{value[1]:g}"
+    return f"{value:g}"
+
+
 def markdown(report: dict, note: str = "") -> str:
     """The report as markdown: settings, one table per kind, and where the default gait holds up."""
     lines = [f"# Robustness report: `{report['subject']}`", ""]
@@ -272,6 +296,10 @@ def markdown(report: dict, note: str = "") -> str:
               "fall; turning scenarios are judged by it). Distance: along the course (m). acc std: trunk "
               "accelerometer std x / y / z over the episode (m/s^2). Default: the untrained default gait "
               "(action 0).", ""]
+    if report.get("randomization"):
+        ranges = "; ".join(f"{k} {_range_text(v)}" for k, v in report["randomization"].items())
+        lines += [f"Randomised robot: each episode in its own robot, terrain and IMU (`op3mjx.randomize`; the same "
+                  f"draws for policy and default gait): {ranges}.", ""]
     header = ("| case | policy success | policy no-fall | policy dist (m) | policy acc std x/y/z | default success "
               "| default no-fall | default dist (m) | default acc std x/y/z | verdict |")
     for kind, title in (("scenario", "Scenarios"), ("heldout", "Held-out terrains (unseen in training)")):

@@ -94,3 +94,40 @@ def test_bad_input_exits_2(tmp_path, capsys):
     assert "error:" in capsys.readouterr().err
     with pytest.raises(FileNotFoundError):
         robustness.load_subject(tmp_path / "missing")
+
+
+def test_randomized_report_runs_every_episode_in_its_drawn_robot(tmp_path, capsys):
+    """--randomize with a one-point range (servo kp x 0.5, all else off) gives exactly the rows of that model,
+    which differ from the nominal robot's; the ranges are recorded, and a resume with others is refused."""
+    import dataclasses
+
+    import mujoco
+    import numpy as np
+    from op3mjx.env import OP3Env
+    out = tmp_path / "randomized"
+    args = [str(POLICY), "--scenarios", "flat", "--episodes", "2", "--steps", "2", "--heldout", "0", "--out", str(out),
+            "--jax-cache", "", "--randomize", "friction=none", "mass_scale=1,1", "kp_scale=0.5,0.5",
+            "damping_scale=1,1", "platform_height_scale=1,1", "imu_noise_std=0", "imu_bias_std=0"]
+    assert cli.main(args) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["randomization"]["kp_scale"] == [0.5, 0.5] and report["randomization"]["friction"] is None
+    assert "Randomised robot" in (out / "report.md").read_text()
+    (row,) = report["rows"]
+
+    subject = robustness.load_subject(POLICY)
+    config = dataclasses.replace(subject.env_config, scenario="flat", terrain="flat")
+    env = OP3Env(config)
+    servos = np.flatnonzero(env.mj_model.actuator_biastype == mujoco.mjtBias.mjBIAS_AFFINE)
+    weak = env.sys.tree_replace({"actuator_gainprm": env.sys.actuator_gainprm.at[servos, 0].multiply(0.5),
+                                 "actuator_biasprm": env.sys.actuator_biasprm.at[servos, 1].multiply(0.5)})
+    nominal, expected = robustness._mjx_case(subject, config, 2, 0, 2, systems=(None, weak))
+    for who, k in (("policy", 0), ("default", 1)):
+        for key in ("mean_distance_m", "acc_std_x", "acc_std_z"):
+            assert row[who][key] == pytest.approx(expected[k][key], abs=2e-3), (who, key)
+        assert abs(row[who]["acc_std_z"] - nominal[k]["acc_std_z"]) > 0.05  # weaker servos shake otherwise
+
+    assert cli.main(args[:-1] + ["imu_bias_std=0.1", "--resume"]) == 2
+    assert "randomization" in capsys.readouterr().err
+    assert cli.main(args + ["--backend", "mujoco", "--overwrite"]) == 2
+    assert "needs --backend mjx" in capsys.readouterr().err
+    assert cli.main(args[:-1] + ["gravity=1,2", "--overwrite"]) == 2 and "FIELD one of" in capsys.readouterr().err
