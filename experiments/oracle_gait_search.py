@@ -31,6 +31,14 @@ does differ (by up to 18.6 m/s^2), and a staircase-aware oracle (`--stair-climb-
 0-1 everywhere, a harder one on step 2 only where there are up-steps) crosses flat 21/21 and paper_x4 16/21:
 that is the teacher for one controller of both terrains, a policy that reads the staircase from that window.
 
+Platform heights that vary (`--height-scales`, each scale ranked as its own terrain; 2026-12-18, this repo's
+CPU, results/oracle_gait_search/paper_x4_height_scales.json, 11 start offsets per scale): the paper_x4 step
+schedule is tuned to its heights. It crosses 9/11 at x0.9 and x1, but 5/11 at x0.75 and x1.1, 2/11 at x1.25 and
+1/11 at x0.5; the two-terrain schedule is alike. The best of 150 perturbations ranked on x0.75, x1, x1.25 crosses
+5-7/11 at every scale from 0.75 to 1.25 (and 0/11 at x0.5): one clock-timed climb can be made to work across a
++-25% height range only at about half the success. So training with `op3mjx.randomize`'s default platform range
+(x0.75-1.25) asks the policy to sense the heights from the accelerometer, or to settle for such a compromise.
+
     python -m experiments.oracle_gait_search --terrain paper_x4 --samples 1000 --out /tmp/oracle.json
     python -m experiments.oracle_gait_search --around /tmp/oracle.json --samples 300 --out /tmp/oracle_refined.json
     python -m experiments.oracle_gait_search --trigger step --around results/oracle_gait_search/paper_x4.json \
@@ -40,6 +48,8 @@ that is the teacher for one controller of both terrains, a policy that reads the
     python -m experiments.oracle_gait_search --trigger step --around /tmp/both.json --climb-at 0,1 \
         --stair-climb-from results/oracle_gait_search/paper_x4.json --stair-climb-at 2 --sigma 0.08 \
         --terrain flat paper_x4 --samples 300 --out /tmp/aware.json
+    python -m experiments.oracle_gait_search --trigger step --around results/oracle_gait_search/paper_x4.json \
+        --keep-climb-at --sigma 0.15 --height-scales 0.75,1,1.25 --samples 150 --out /tmp/heights.json
     python -m experiments.oracle_gait_search --mjx-check results/oracle_gait_search/paper_x4.json \
         --mjx-episodes 32 --out results/oracle_gait_search/paper_x4_mjx_step_schedule.json
 
@@ -114,6 +124,16 @@ def up_step_edges(terrain: scene.TerrainConfig) -> list[float]:
     """x (m) of the platform edges where the ground steps up; [] for flat ground."""
     heights = (0.0,) + terrain.heights + (0.0,)
     return [x for x, h0, h1 in zip(terrain.platform_edges, heights[:-1], heights[1:]) if h1 > h0]
+
+
+def scaled_terrains(name: str, scales) -> list[scene.TerrainConfig]:
+    """Terrain `name` with its platform heights times each of `scales` (named `<name>_x<scale>`; a scale of 1
+    keeps the name); a terrain without up-steps once, as it is."""
+    base = scene.get_terrain(name)
+    if not up_step_edges(base) or list(scales) == [1.0]:
+        return [base]
+    return [base if s == 1.0 else dataclasses.replace(base, name=f"{name}_x{s:g}", height_scale=base.height_scale * s)
+            for s in scales]
 
 
 def sample_candidate(rng: np.random.Generator, default: np.ndarray) -> dict:
@@ -254,6 +274,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--terrain", nargs="+", default=["paper_x4"], choices=tuple(scene.TERRAIN_PRESETS),
                    help="one or more terrains: a candidate is ranked by its crossings on the worst of them")
+    p.add_argument("--height-scales", default="1", help="platform height scales, comma separated: each terrain "
+                   "with up-steps counts once per scale (as `<terrain>_x<scale>`) in the worst-of ranking")
     p.add_argument("--samples", type=int, default=60)
     p.add_argument("--offsets", default="-0.04,-0.02,0,0.02,0.04",
                    help="start x offsets (m), comma-separated (a leading minus needs --offsets=...)")
@@ -287,11 +309,18 @@ def main(argv: list[str] | None = None) -> int:
             p.error("--mjx-check runs on one --terrain")
         return _mjx_check(args)
     offsets = [float(v) for v in args.offsets.split(",")]
+    try:
+        scales = [float(v) for v in args.height_scales.split(",")]
+    except ValueError:
+        p.error(f"--height-scales takes numbers, comma separated; got {args.height_scales!r}")
+    if not scales or min(scales) <= 0:
+        p.error("--height-scales must be > 0")
     policy = deploy.Policy.load(POLICY_DIR)
     setups = []
     for name in dict.fromkeys(args.terrain):
-        config = EnvConfig(terrain=name, preprocess=policy.preprocessing)
-        setups.append((name, scene.build_model(scene.get_terrain(name), config.sim), config))
+        for terrain in scaled_terrains(name, scales):
+            config = EnvConfig(terrain=terrain, preprocess=policy.preprocessing)
+            setups.append((terrain.name, scene.build_model(terrain, config.sim), config))
     default = policy.action_to_values(np.zeros(policy.action_size))
     rng = np.random.default_rng(args.seed)
     around = json.loads(Path(args.around).read_text())["results"][0] if args.around else None

@@ -167,3 +167,22 @@ def test_several_terrains_rank_by_the_worst_one(tmp_path):
     for bad in (["--keep-climb-at"], ["--stair-climb-from", str(RESULTS)], ["--climb-at", "0"]):
         with pytest.raises(SystemExit):  # need --around and --trigger step
             og.main(bad + ["--samples", "1"])
+
+
+def test_height_scales_rank_each_scaled_staircase_as_its_own_terrain(tmp_path):
+    """--height-scales: paper_x4 counts once per scale (heights scaled, flat once as it is); the committed step
+    schedule, tuned to paper_x4's heights, crosses them but not the same staircase at half height."""
+    scaled = og.scaled_terrains("paper_x4", [0.5, 1.0])
+    assert [t.name for t in scaled] == ["paper_x4_x0.5", "paper_x4"]
+    np.testing.assert_allclose(scaled[0].heights, 0.5 * np.asarray(X4.heights))
+    assert og.scaled_terrains("flat", [0.5, 1.0]) == [scene.get_terrain("flat")]
+    out = tmp_path / "scaled.json"
+    assert og.main(["--trigger", "step", "--around", str(RESULTS), "--sigma", "0", "--samples", "1",
+                    "--offsets=-0.02,0.0,0.02", "--height-scales", "0.5,1", "--terrain", "flat", "paper_x4",
+                    "--out", str(out)]) == 0
+    row = json.loads(out.read_text())["results"][0]
+    assert row["crossed_per_terrain"]["paper_x4"] >= 2 and row["crossed_per_terrain"]["paper_x4_x0.5"] == 0
+    assert set(row["crossed_per_terrain"]) == {"flat", "paper_x4_x0.5", "paper_x4"}
+    for bad in ("0,1", "x"):
+        with pytest.raises(SystemExit):
+            og.main(["--height-scales", bad, "--samples", "1"])
