@@ -72,9 +72,10 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 
-from op3mjx import deploy, evaluate, gait, rollout, scene, train
+from op3mjx import deploy, evaluate, gait, randomize, rollout, scene, train
 from op3mjx.env import EnvConfig, OP3Env
 
 POLICY_DIR = Path(__file__).resolve().parent.parent / "assets" / "policies" / "ppo_paper_x4"  # gait mapping only
@@ -173,9 +174,12 @@ def sample_climb_steps(rng: np.random.Generator) -> tuple[int, ...]:
 
 
 def evaluate_candidate(policy, model, config: EnvConfig, candidate: dict, offsets) -> dict:
+    """One episode per start offset in `model`, or per offset and model of a list of models (e.g. randomised
+    robots, `randomize.native_models`)."""
     terrain = scene.get_terrain(config.terrain)
+    models = [model] if isinstance(model, mujoco.MjModel) else list(model)
     crossed, reached, climbs = 0, [], 0
-    for x0 in offsets:
+    for model, x0 in ((m, x0) for m in models for x0 in offsets):
         oracle = OracleSchedule(policy, terrain, candidate["cruise"], candidate["climb"], candidate["near"],
                                 candidate["far"], candidate.get("climb_at"), candidate.get("stair_climb"),
                                 tuple(candidate.get("stair_climb_at", ())))
@@ -191,8 +195,8 @@ def evaluate_candidate(policy, model, config: EnvConfig, candidate: dict, offset
             **({} if candidate.get("stair_climb") is None else {
                 "stair_climb": dict(zip(names, map(float, candidate["stair_climb"]))),
                 "stair_climb_at": [int(k) for k in candidate["stair_climb_at"]]}),
-            "crossed": crossed, "episodes": len(offsets), "mean_x_at_end_m": float(np.mean(reached)),
-            "climb_steps_per_episode": climbs / len(offsets)}
+            "crossed": crossed, "episodes": len(reached), "mean_x_at_end_m": float(np.mean(reached)),
+            "climb_steps_per_episode": climbs / len(reached)}
 
 
 def evaluate_on_terrains(policy, setups, candidate: dict, offsets) -> dict:
@@ -254,7 +258,7 @@ def step_schedule_teacher(policy: deploy.Policy, config: EnvConfig, schedule: di
 
 
 def load_step_schedule(path: str | Path) -> dict:
-    """The step schedule of a results file of this script: its `step_schedule` entry, else its best result."""
+    """The chosen schedule of a results file of this script: its `step_schedule` entry, else its best result."""
     found = json.loads(Path(path).read_text())
     return found["step_schedule"]["candidate"] if "step_schedule" in found else found["results"][0]
 
@@ -276,6 +280,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="one or more terrains: a candidate is ranked by its crossings on the worst of them")
     p.add_argument("--height-scales", default="1", help="platform height scales, comma separated: each terrain "
                    "with up-steps counts once per scale (as `<terrain>_x<scale>`) in the worst-of ranking")
+    p.add_argument("--randomize-robot", type=int, default=0, metavar="N",
+                   help="every (terrain, offset) in N randomised robots (op3mjx.randomize's robot ranges, the same N "
+                        "robots for every candidate) instead of the nominal one")
+    p.add_argument("--randomize", nargs="*", default=[], metavar="FIELD=VALUE",
+                   help="with --randomize-robot: change a range (as op3mjx.evaluate --randomize), e.g. kp_scale=0.9,1.1")
     p.add_argument("--samples", type=int, default=60)
     p.add_argument("--offsets", default="-0.04,-0.02,0,0.02,0.04",
                    help="start x offsets (m), comma-separated (a leading minus needs --offsets=...)")
@@ -315,16 +324,30 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--height-scales takes numbers, comma separated; got {args.height_scales!r}")
     if not scales or min(scales) <= 0:
         p.error("--height-scales must be > 0")
-    policy = deploy.Policy.load(POLICY_DIR)
-    setups = []
-    for name in dict.fromkeys(args.terrain):
-        for terrain in scaled_terrains(name, scales):
-            config = EnvConfig(terrain=terrain, preprocess=policy.preprocessing)
-            setups.append((terrain.name, scene.build_model(terrain, config.sim), config))
+    if args.randomize_robot < 0 or (args.randomize and not args.randomize_robot):
+        p.error("--randomize-robot must be >= 0, and --randomize needs it")
+    try:
+        robots = evaluate.randomization_with(
+            dataclasses.replace(randomize.RandomizationConfig(), platform_height_scale=(1.0, 1.0)), args.randomize)
+        robot_keys = jax.random.split(jax.random.PRNGKey(args.seed), max(args.randomize_robot, 1))
+        policy = deploy.Policy.load(POLICY_DIR)
+        setups = []
+        for name in dict.fromkeys(args.terrain):
+            for terrain in scaled_terrains(name, scales):
+                config = EnvConfig(terrain=terrain, preprocess=policy.preprocessing)
+                model = scene.build_model(terrain, config.sim)
+                if args.randomize_robot:
+                    model = randomize.native_models(model, robots, robot_keys)
+                setups.append((terrain.name, model, config))
+    except ValueError as err:
+        p.error(str(err))
     default = policy.action_to_values(np.zeros(policy.action_size))
     rng = np.random.default_rng(args.seed)
-    around = json.loads(Path(args.around).read_text())["results"][0] if args.around else None
-    stair_from = json.loads(Path(args.stair_climb_from).read_text())["results"][0] if args.stair_climb_from else None
+    try:
+        around = load_step_schedule(args.around) if args.around else None
+        stair_from = load_step_schedule(args.stair_climb_from) if args.stair_climb_from else None
+    except (OSError, ValueError, KeyError, IndexError) as err:
+        p.error(f"--around / --stair-climb-from: not a results file of this script ({err})")
     if stair_from is not None:  # a staircase-aware result is refined around its own stair setting
         stair_from = {**stair_from, "climb": stair_from.get("stair_climb", stair_from["climb"])}
     climb_at = None if args.climb_at is None else tuple(int(k) for k in args.climb_at.split(","))
@@ -348,7 +371,9 @@ def main(argv: list[str] | None = None) -> int:
     results.sort(key=rank_key)
     report = {"terrain": args.terrain[0] if len(setups) == 1 else [name for name, _, _ in setups],
               "offsets": offsets, "seed": args.seed, "samples": args.samples,
-              "trigger": args.trigger,
+              "trigger": args.trigger, "height_scales": scales,
+              "randomized_robots": args.randomize_robot and {"count": args.randomize_robot,
+                                                            "ranges": dataclasses.asdict(robots)},
               "around": around, "sigma": args.sigma if around else None,
               "seconds": time.time() - t0, "results": results}
     if args.out:

@@ -21,6 +21,7 @@ metrics keep the true signal), drawn from the env's info rng.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 from typing import Callable
@@ -127,3 +128,27 @@ def randomize_model(sys, rng: jax.Array, config: RandomizationConfig, where: Tar
 def make_randomization_fn(mj_model: mujoco.MjModel, config: RandomizationConfig) -> Callable:
     """`fn(sys, rng) -> (sys_batched, in_axes)` for brax's / our loops' `randomization_fn` argument."""
     return functools.partial(randomize_model, config=config, where=targets(mj_model))
+
+
+NATIVE_FIELDS = ("pair_friction", "body_mass", "body_inertia", "actuator_gainprm", "actuator_biasprm", "dof_damping")
+
+
+def native_models(mj_model: mujoco.MjModel, config: RandomizationConfig, rng: jax.Array) -> list[mujoco.MjModel]:
+    """Copies of `mj_model` for native MuJoCo, one per key of the (n, 2) batch `rng`, with the robot fields
+    drawn exactly as `randomize_model` draws them in MJX for those keys. Platform heights are not drawn
+    (native episodes judge falls by the TerrainConfig's heights): a platform range other than (1, 1) raises
+    ValueError; the IMU noise and bias (observation, not model) are not applied."""
+    from mujoco import mjx
+    if tuple(config.platform_height_scale) != (1.0, 1.0):
+        raise ValueError("native randomised models draw the robot only: set platform_height_scale to (1, 1) "
+                         "(scale the terrain itself for other heights)")
+    batched, in_axes = randomize_model(mjx.put_model(mj_model), rng, config, targets(mj_model))
+    drawn = [f for f in NATIVE_FIELDS if getattr(in_axes, f) == 0]
+    values = {f: np.asarray(getattr(batched, f)) for f in drawn}
+    models = []
+    for i in range(len(rng)):
+        model = copy.copy(mj_model)  # a deep copy
+        for f in drawn:
+            getattr(model, f)[:] = values[f][i]
+        models.append(model)
+    return models

@@ -186,3 +186,21 @@ def test_height_scales_rank_each_scaled_staircase_as_its_own_terrain(tmp_path):
     for bad in ("0,1", "x"):
         with pytest.raises(SystemExit):
             og.main(["--height-scales", bad, "--samples", "1"])
+
+
+def test_randomized_robots_multiply_the_episodes_and_are_recorded(tmp_path):
+    """--randomize-robot N: each offset in N robots drawn by op3mjx.randomize (the same for every candidate), the
+    ranges written to the report; --randomize without it, or a platform range (native: robot only), is refused."""
+    out = tmp_path / "robots.json"
+    args = ["--trigger", "step", "--around", str(RESULTS), "--sigma", "0", "--samples", "1", "--offsets=0.0",
+            "--out", str(out)]
+    assert og.main(args + ["--randomize-robot", "2", "--randomize", "kp_scale=0.5,0.6"]) == 0
+    report = json.loads(out.read_text())
+    row = report["results"][0]
+    assert row["episodes"] == 2 and report["randomized_robots"]["count"] == 2
+    assert report["randomized_robots"]["ranges"]["kp_scale"] == [0.5, 0.6]
+    assert row["crossed"] == 0  # servos at half strength do not carry the robot up paper_x4
+    assert og.main(args) == 0 and json.loads(out.read_text())["results"][0]["crossed"] == 1  # the nominal robot does
+    for bad in (["--randomize", "kp_scale=0.9,1.1"], ["--randomize-robot", "2", "--randomize", "platform_height_scale=0.5,1"]):
+        with pytest.raises(SystemExit):
+            og.main(args + bad)

@@ -174,3 +174,26 @@ def test_evaluation_is_nominal_for_a_randomised_policy(tmp_path):
     window = jnp.ones((128, 3))
     sensed = OP3Env(config)._sensed(window, {}, jax.random.PRNGKey(0))
     np.testing.assert_array_equal(np.asarray(sensed), np.asarray(window))
+
+
+def test_native_models_carry_the_mjx_draws_and_change_nothing_else(env):
+    """randomize.native_models: copies of the MuJoCo model with the robot fields MJX draws for the same keys;
+    the source model stays nominal; platform ranges are refused (native falls follow the TerrainConfig)."""
+    import mujoco
+    robot_only = dataclasses.replace(RandomizationConfig(), platform_height_scale=(1.0, 1.0))
+    keys = jax.random.split(jax.random.PRNGKey(3), 3)
+    sys_v, _ = randomize.make_randomization_fn(env.mj_model, robot_only)(env.sys, rng=keys)
+    nominal_mass = env.mj_model.body_mass.copy()
+    models = randomize.native_models(env.mj_model, robot_only, keys)
+    assert len(models) == 3
+    for i, model in enumerate(models):
+        for field in randomize.NATIVE_FIELDS:
+            np.testing.assert_allclose(getattr(model, field), np.asarray(getattr(sys_v, field))[i], rtol=1e-6)
+        np.testing.assert_array_equal(model.geom_size, env.mj_model.geom_size)
+    assert not np.allclose(models[0].body_mass, models[1].body_mass)
+    np.testing.assert_array_equal(env.mj_model.body_mass, nominal_mass)
+    data = mujoco.MjData(models[0])  # a usable model
+    mujoco.mj_step(models[0], data)
+    assert np.isfinite(data.qpos).all()
+    with pytest.raises(ValueError, match="platform_height_scale"):
+        randomize.native_models(env.mj_model, RandomizationConfig(), keys)
