@@ -39,6 +39,16 @@ schedule is tuned to its heights. It crosses 9/11 at x0.9 and x1, but 5/11 at x0
 +-25% height range only at about half the success. So training with `op3mjx.randomize`'s default platform range
 (x0.75-1.25) asks the policy to sense the heights from the accelerometer, or to settle for such a compromise.
 
+Randomised robots (`--randomize-robot N`: each offset in N robots drawn with `op3mjx.randomize`'s robot ranges
+as native models, `randomize.native_models`, the same N for every candidate; 2026-12-18, this repo's CPU,
+results/oracle_gait_search/paper_x4_randomized_robots.json, 6 robots x 5 offsets): the paper_x4 step schedule
+(3/5 in the nominal robot) crosses 4/30 with all default robot ranges, and as often with servo damping
+0.8-1.2 alone (a single damping of x0.8 or x0.9: 0/5, 1/5); friction 0.6-1.2 alone 11/30, mass 0.9-1.1 alone
+20/30, kp 0.85-1.15 alone 16/30. Ranked in those 6 robots, the best of 100 perturbations crosses 11/30; the
+two-terrain schedule ranked in 4 robots keeps flat ground (20/20) but crosses paper_x4 3/20. The open-loop
+climb is tuned to one robot: a controller that crosses in randomised robots has to correct the climb from
+what it senses, which is what the RL runs on randomised robots (`op3mjx.train --randomize`) are for.
+
     python -m experiments.oracle_gait_search --terrain paper_x4 --samples 1000 --out /tmp/oracle.json
     python -m experiments.oracle_gait_search --around /tmp/oracle.json --samples 300 --out /tmp/oracle_refined.json
     python -m experiments.oracle_gait_search --trigger step --around results/oracle_gait_search/paper_x4.json \
@@ -50,6 +60,8 @@ schedule is tuned to its heights. It crosses 9/11 at x0.9 and x1, but 5/11 at x0
         --terrain flat paper_x4 --samples 300 --out /tmp/aware.json
     python -m experiments.oracle_gait_search --trigger step --around results/oracle_gait_search/paper_x4.json \
         --keep-climb-at --sigma 0.15 --height-scales 0.75,1,1.25 --samples 150 --out /tmp/heights.json
+    python -m experiments.oracle_gait_search --trigger step --around results/oracle_gait_search/paper_x4.json \
+        --keep-climb-at --sigma 0.15 --randomize-robot 6 --samples 100 --seed 2 --out /tmp/robots.json
     python -m experiments.oracle_gait_search --mjx-check results/oracle_gait_search/paper_x4.json \
         --mjx-episodes 32 --out results/oracle_gait_search/paper_x4_mjx_step_schedule.json
 
