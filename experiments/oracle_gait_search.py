@@ -40,7 +40,7 @@ schedule is tuned to its heights. It crosses 9/11 at x0.9 and x1, but 5/11 at x0
 (x0.75-1.25) asks the policy to sense the heights from the accelerometer, or to settle for such a compromise.
 
 Randomised robots (`--randomize-robot N`: each offset in N robots drawn with `op3mjx.randomize`'s robot ranges
-as native models, `randomize.native_models`, the same N for every candidate; 2026-12-18, this repo's CPU,
+as native models, `randomize.native_episodes`, the same N for every candidate; 2026-12-18, this repo's CPU,
 results/oracle_gait_search/paper_x4_randomized_robots.json, 6 robots x 5 offsets): the paper_x4 step schedule
 (3/5 in the nominal robot) crosses 4/30 with all default robot ranges, and as often with servo damping
 0.8-1.2 alone (a single damping of x0.8 or x0.9: 0/5, 1/5); friction 0.6-1.2 alone 11/30, mass 0.9-1.1 alone
@@ -187,7 +187,7 @@ def sample_climb_steps(rng: np.random.Generator) -> tuple[int, ...]:
 
 def evaluate_candidate(policy, model, config: EnvConfig, candidate: dict, offsets) -> dict:
     """One episode per start offset in `model`, or per offset and model of a list of models (e.g. randomised
-    robots, `randomize.native_models`)."""
+    robots, `randomize.native_episodes`)."""
     terrain = scene.get_terrain(config.terrain)
     models = [model] if isinstance(model, mujoco.MjModel) else list(model)
     crossed, reached, climbs = 0, [], 0
@@ -349,7 +349,10 @@ def main(argv: list[str] | None = None) -> int:
                 config = EnvConfig(terrain=terrain, preprocess=policy.preprocessing)
                 model = scene.build_model(terrain, config.sim)
                 if args.randomize_robot:
-                    model = randomize.native_models(model, robots, robot_keys)
+                    if tuple(robots.platform_height_scale) != (1.0, 1.0):
+                        raise ValueError("--randomize-robot draws the robot only (platform_height_scale stays 1,1): "
+                                         "--height-scales varies the platforms")
+                    model = [m for _, m in randomize.native_episodes(terrain, config.sim, robots, robot_keys)]
                 setups.append((terrain.name, model, config))
     except ValueError as err:
         p.error(str(err))

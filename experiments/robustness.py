@@ -12,7 +12,7 @@ case (report.json `"complete": false` and a PARTIAL line in report.md until the 
 is cut off keeps what it evaluated, and `--resume` finishes it later (possibly on another machine: each
 row names its device) without evaluating the kept cases again; the settings must be the same. A folder
 that already holds a report is refused unless `--resume` or `--overwrite` says what to do with it.
---randomize (MJX) runs every case in randomised robots, one per episode: the ranges the subject trained
+--randomize runs every case in randomised robots, one per episode: the ranges the subject trained
 with (`op3mjx.randomize`'s defaults if none), FIELD=VALUE changing one (as `op3mjx.evaluate --randomize`).
 Exit code 2: bad input (unknown scenario, missing or corrupt policy folder or report, other settings).
 """

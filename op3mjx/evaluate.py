@@ -2,7 +2,7 @@
 
     python -m op3mjx.evaluate POLICY_DIR --backend mujoco|mjx --terrain NAME --episodes N
         [--scenario NAME] [--seed S] [--steps K] [--video out.mp4|out.gif] [--json]
-        [--stochastic] [--randomize [FIELD=LO,HI ...]]   (mjx)
+        [--randomize [FIELD=LO,HI ...]] [--stochastic (mjx)]
 
 --scenario: one of `op3mjx.scenarios.SCENARIOS` (default: the training env's, `staircase`). A scenario
 with its own terrain walks on it (combining it with another --terrain is an error). The vibrating floor
@@ -28,16 +28,20 @@ JSON object on the last line. --video renders the first episode offscreen (track
 current gait parameters overlaid), always in native MuJoCo (with --backend mjx the video episode is
 a native replay of episode 0, marked "video_backend": "mujoco").
 
-Two mjx-only departures from that, to see what training sees: --stochastic samples each action from the
-policy's tanh-normal distribution (as exploration does) instead of tanh(loc); --randomize runs each episode
-in its own randomised robot (friction, masses, servo gains, platform heights; IMU noise and bias) with the
-ranges the policy trained with (`op3mjx.randomize`'s defaults if none), FIELD=VALUE changing a range.
+Two departures from that, to see what training sees: --stochastic (mjx) samples each action from the
+policy's tanh-normal distribution (as exploration does) instead of tanh(loc); --randomize (both backends)
+runs each episode in its own randomised robot (friction, masses, servo gains, platform heights; IMU noise and
+bias) with the ranges the policy trained with (`op3mjx.randomize`'s defaults if none), FIELD=VALUE changing a
+range. Episode i gets the same robot and platforms on both backends (`randomize.native_episodes` copies the
+MJX draws of the seed into native models); the native IMU noise and bias have the same distribution as MJX's
+but their own draws.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import math
 import sys
@@ -190,9 +194,11 @@ class _Episode:
 
 
 def run_episode(policy: deploy.Policy, model: mujoco.MjModel, config: EnvConfig, start_x: float,
-                num_steps: int | None = None, frame_callback=None, on_step=None) -> _Episode:
+                num_steps: int | None = None, frame_callback=None, on_step=None,
+                sense: Callable[[np.ndarray], np.ndarray] | None = None) -> _Episode:
     """One closed-loop episode in native MuJoCo (see module docstring). `on_step(gait_step, command, data)`
-    is called when each gait step starts."""
+    is called when each gait step starts; `sense(window) -> window` (e.g. IMU noise) changes what the policy
+    observes, not the rewards or metrics."""
     terrain = scene.get_terrain(config.terrain)
     num_steps = num_steps or config.episode_steps
     rew = config.reward
@@ -231,7 +237,7 @@ def run_episode(policy: deploy.Policy, model: mujoco.MjModel, config: EnvConfig,
     ep = _Episode()
     for step in range(num_steps):
         swing = 1.0 if phase < 0.5 * period else -1.0
-        command = policy.act(window, current_gait=command, swing_flag=swing,
+        command = policy.act(window if sense is None else sense(window), current_gait=command, swing_flag=swing,
                              gait_step=step if policy.observes_gait_step else None)
         if on_step is not None:
             on_step(step, command, data)
@@ -285,24 +291,54 @@ def run_episode(policy: deploy.Policy, model: mujoco.MjModel, config: EnvConfig,
 
 def evaluate_mujoco(policy: deploy.Policy, terrain: str, episodes: int = 1, seed: int = 0,
                     num_steps: int | None = None, recorder=None, config: EnvConfig | None = None,
-                    offsets: np.ndarray | None = None) -> EvalResult:
+                    offsets: np.ndarray | None = None,
+                    randomization: RandomizationConfig | None = None) -> EvalResult:
     """`episodes` episodes in native MuJoCo; `recorder` (op3mjx.video.Recorder) films the first one.
-    `offsets` (m) replaces the seed's start offsets (e.g. to replay one episode of a larger batch)."""
+    `offsets` (m) replaces the seed's start offsets (e.g. to replay one episode of a larger batch).
+    `randomization`: episode i in the robot and platforms MJX draws for it (`native_randomization`), with
+    IMU noise and bias of that config added to what the policy observes."""
     if episodes < 1:
         raise ValueError("episodes must be >= 1")
     config = config or env_config_for(policy, terrain)
     scenario = scenarios.get_scenario(config.scenario)
     if scenario.vibration is not None or scenario.impacts is not None:
         raise ValueError(f"scenario {scenario.name!r} (vibrating floor / balls) runs in MJX only: use --backend mjx")
-    model = scene.build_model(scene.get_terrain(config.terrain), config.sim)
     offsets = start_offsets(config, episodes, seed) if offsets is None else np.asarray(offsets, np.float64)
+    if randomization is None:
+        setups = [(config, scene.build_model(scene.get_terrain(config.terrain), config.sim), None)] * len(offsets)
+    else:
+        setups = native_randomization(config, randomization, len(offsets), seed)
     results = []
-    for i, start_x in enumerate(offsets):
+    for i, (start_x, (episode_config, model, sense)) in enumerate(zip(offsets, setups)):
         callback, on_step = None, None
         if i == 0 and recorder is not None:
             callback, on_step = recorder.callback, _overlay_updater(recorder, policy, config, num_steps)
-        results.append(run_episode(policy, model, config, float(start_x), num_steps, callback, on_step))
+        results.append(run_episode(policy, model, episode_config, float(start_x), num_steps, callback, on_step, sense))
     return _to_eval_result(results)
+
+
+def native_randomization(config: EnvConfig, randomization: RandomizationConfig, episodes: int,
+                         seed: int) -> list[tuple[EnvConfig, mujoco.MjModel, Callable | None]]:
+    """[(episode config, model, sense)] for `episodes` randomised native episodes: the robot and platforms
+    that `rollout.evaluate` draws for episode i of `seed` in MJX (`randomize.native_episodes` with the same
+    keys), and `sense` adding IMU bias (per episode) and noise (per sample), m/s^2, drawn from the seed."""
+    from op3mjx import randomize
+    reset_key, _ = jax.random.split(jax.random.PRNGKey(seed))  # as rollout.evaluate splits its seed
+    keys = jax.random.split(jax.random.fold_in(reset_key, 1), episodes)
+    rng = np.random.default_rng(seed)
+    out = []
+    for terrain, model in randomize.native_episodes(config.terrain, config.sim, randomization, keys):
+        bias = randomization.imu_bias_std * rng.normal(size=3)
+        sense = None
+        if randomization.imu_noise_std > 0 or randomization.imu_bias_std > 0:
+            sense = functools.partial(_imu, bias=bias, std=randomization.imu_noise_std,
+                                      rng=np.random.default_rng(rng.integers(2 ** 32)))
+        out.append((dataclasses.replace(config, terrain=terrain), model, sense))
+    return out
+
+
+def _imu(window: np.ndarray, bias: np.ndarray, std: float, rng: np.random.Generator) -> np.ndarray:
+    return window + bias + std * rng.normal(size=window.shape)
 
 
 def _to_eval_result(episodes: list[_Episode]) -> EvalResult:
@@ -405,7 +441,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--stochastic", action="store_true",
                         help="mjx: sample actions from the policy's distribution, as training explores")
     parser.add_argument("--randomize", nargs="*", default=None, metavar="FIELD=VALUE",
-                        help="mjx: each episode in its own randomised robot (the policy's training ranges, or "
+                        help="each episode in its own randomised robot (the policy's training ranges, or "
                              "op3mjx.randomize's defaults; FIELD=VALUE changes one, e.g. platform_height_scale=0.5,1.5)")
     parser.add_argument("--video", default=None, help="render the first episode to this .mp4 / .gif")
     parser.add_argument("--json", action="store_true", help="print one JSON object on the last line")
@@ -416,8 +452,10 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--episodes must be >= 1")
         if args.steps is not None and args.steps < 1:
             raise ValueError("--steps must be >= 1")
-        if args.backend == "mujoco" and (args.stochastic or args.randomize is not None):
-            raise ValueError("--stochastic and --randomize need --backend mjx")
+        if args.backend == "mujoco" and args.stochastic:
+            raise ValueError("--stochastic needs --backend mjx")
+        if args.video and args.backend == "mjx" and args.randomize is not None:
+            raise ValueError("--video films a native replay: with --randomize use --backend mujoco to film its episode 0")
         policy = deploy.Policy.load(args.policy_dir)
         config = env_config_for(policy, args.terrain, args.scenario)
         randomization = None if args.randomize is None else training_randomization(policy, args.randomize)
@@ -426,7 +464,8 @@ def main(argv: list[str] | None = None) -> int:
             from op3mjx import video
             recorder = video.Recorder(fps=30)
         if args.backend == "mujoco":
-            result = evaluate_mujoco(policy, config.terrain, args.episodes, args.seed, args.steps, recorder, config)
+            result = evaluate_mujoco(policy, config.terrain, args.episodes, args.seed, args.steps, recorder, config,
+                                     randomization=randomization)
         else:
             result = evaluate_mjx(policy, config.terrain, args.episodes, args.seed, args.steps, config,
                                   stochastic=args.stochastic, randomization=randomization)

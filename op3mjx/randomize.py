@@ -130,25 +130,35 @@ def make_randomization_fn(mj_model: mujoco.MjModel, config: RandomizationConfig)
     return functools.partial(randomize_model, config=config, where=targets(mj_model))
 
 
+
 NATIVE_FIELDS = ("pair_friction", "body_mass", "body_inertia", "actuator_gainprm", "actuator_biasprm", "dof_damping")
 
 
-def native_models(mj_model: mujoco.MjModel, config: RandomizationConfig, rng: jax.Array) -> list[mujoco.MjModel]:
-    """Copies of `mj_model` for native MuJoCo, one per key of the (n, 2) batch `rng`, with the robot fields
-    drawn exactly as `randomize_model` draws them in MJX for those keys. Platform heights are not drawn
-    (native episodes judge falls by the TerrainConfig's heights): a platform range other than (1, 1) raises
-    ValueError; the IMU noise and bias (observation, not model) are not applied."""
+def native_episodes(terrain, sim, config: RandomizationConfig, rng: jax.Array) -> list[tuple]:
+    """[(TerrainConfig, mujoco.MjModel)] for native MuJoCo, one per key of the (n, 2) batch `rng`, with the
+    draws `randomize_model` makes in MJX for those keys: the robot fields copied into the model, and the
+    platform heights as a TerrainConfig (its model built again), so that native fall detection and the
+    finish follow them. `terrain`: an `op3mjx.scene` terrain (name or config), `sim` its SimConfig. IMU noise
+    and bias are not model fields (`op3mjx.evaluate.evaluate_mujoco` adds them to the observation)."""
     from mujoco import mjx
-    if tuple(config.platform_height_scale) != (1.0, 1.0):
-        raise ValueError("native randomised models draw the robot only: set platform_height_scale to (1, 1) "
-                         "(scale the terrain itself for other heights)")
-    batched, in_axes = randomize_model(mjx.put_model(mj_model), rng, config, targets(mj_model))
+    from op3mjx import scene
+    terrain = scene.get_terrain(terrain)
+    base = scene.build_model(terrain, sim)
+    where = targets(base)
+    batched, in_axes = randomize_model(mjx.put_model(base), rng, config, where)
     drawn = [f for f in NATIVE_FIELDS if getattr(in_axes, f) == 0]
     values = {f: np.asarray(getattr(batched, f)) for f in drawn}
-    models = []
+    heights = None
+    if getattr(in_axes, "geom_size") == 0:  # platform i's height scale, from the drawn box sizes
+        heights = np.asarray(batched.geom_size)[:, where.platforms, 2] / base.geom_size[where.platforms, 2]
+    out = []
     for i in range(len(rng)):
-        model = copy.copy(mj_model)  # a deep copy
+        episode_terrain, model = terrain, copy.copy(base)  # copy.copy of an MjModel is a deep copy
+        if heights is not None:
+            episode_terrain = dataclasses.replace(terrain, platform_heights=tuple(
+                float(h * s) for h, s in zip(terrain.platform_heights, heights[i])))
+            model = scene.build_model(episode_terrain, sim)
         for f in drawn:
             getattr(model, f)[:] = values[f][i]
-        models.append(model)
-    return models
+        out.append((episode_terrain, model))
+    return out

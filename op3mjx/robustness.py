@@ -15,9 +15,10 @@ counts as no fall, which is what the turn scenarios measure), mean distance walk
 trunk acceleration std per axis over the episode (m/s^2), and for the ball scenarios the mean impulse the
 balls delivered (N s).
 
-Randomised robot (`randomization`, MJX only): every case runs each episode in its own robot, terrain and IMU
-drawn by `op3mjx.randomize` (the training-time domain randomisation), the same draws for the policy and the
-default gait (same seed); without it the robot is the nominal one.
+Randomised robot (`randomization`): every case runs each episode in its own robot, terrain and IMU drawn by
+`op3mjx.randomize` (the training-time domain randomisation), the same draws for the policy and the default
+gait (same seed; on both backends the same robots, `op3mjx.evaluate.native_randomization`); without it the
+robot is the nominal one.
 """
 
 from __future__ import annotations
@@ -142,12 +143,14 @@ def _mjx_case(subject: Subject, config, episodes: int, seed: int, steps: int | N
 
 
 def _mujoco_case(subject: Subject, config, episodes: int, seed: int, steps: int | None) -> tuple[dict, dict]:
+    """(policy summary, default summary) in native MuJoCo, in randomised robots if `config.randomization`."""
     from op3mjx import evaluate
     if subject.deploy_policy is None:
         raise ValueError("--backend mujoco needs an exported policy folder (python -m op3mjx.export RUN_DIR)")
     default = copy.copy(subject.deploy_policy)
     default.layers = _zero_last_layer(list(subject.deploy_policy.layers))
-    return tuple(_summary(evaluate.evaluate_mujoco(p, config.terrain, episodes, seed, steps, config=config))
+    return tuple(_summary(evaluate.evaluate_mujoco(p, config.terrain, episodes, seed, steps, config=config,
+                                                   randomization=config.randomization))
                  for p in (subject.deploy_policy, default))
 
 
@@ -178,11 +181,9 @@ def run(subject: Subject, scenario_names: Sequence[str], episodes: int = 128, se
     caller can save it before a long run ends (or is cut off). `previous`: an earlier report of the same
     settings (`resumable_rows`); its cases are kept, not evaluated again, so a long report can be finished
     over several (possibly different) machines; each row names the device it ran on. `randomization`: an
-    `op3mjx.randomize.RandomizationConfig`, every case in randomised robots (module docstring; MJX only)."""
+    `op3mjx.randomize.RandomizationConfig`, every case in randomised robots (module docstring)."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
-    if randomization is not None and backend != "mjx":
-        raise ValueError("a randomised robot (--randomize) needs --backend mjx")
     if episodes < 1 or (steps is not None and steps < 1):
         raise ValueError("episodes and steps must be >= 1")
     chosen = [scenarios.get_scenario(n) for n in scenario_names]

@@ -17,7 +17,7 @@ import pytest
 from brax.training.acme import running_statistics, specs
 from brax.training.agents.ppo import networks as ppo_networks
 
-from op3mjx import deploy, evaluate, export, gait, preprocess, walking_param
+from op3mjx import deploy, evaluate, export, gait, preprocess, scene, walking_param
 from op3mjx.env import EnvConfig, OP3Env
 from op3mjx.randomize import RandomizationConfig
 
@@ -485,9 +485,37 @@ def test_randomized_mjx_evaluation_runs_each_episode_in_its_drawn_model(zero_pol
     assert np.abs(drawn.records["acc"] - nominal.records["acc"]).max() > 0.5  # m/s^2: weaker servos move otherwise
 
 
+def test_randomized_native_evaluation_runs_each_episode_in_the_mjx_draw(zero_policy_dir):
+    """--backend mujoco --randomize: episode i in the robot MJX draws for it (kp x 0.5 one-point: exactly the
+    hand-scaled model's episode); IMU noise changes what a policy that reads it does, not the nominal run."""
+    policy = deploy.Policy.load(zero_policy_dir)
+    weak = RandomizationConfig(friction=None, mass_scale=(1, 1), kp_scale=(0.5, 0.5), damping_scale=(1, 1),
+                               platform_height_scale=(1, 1), imu_noise_std=0.0, imu_bias_std=0.0)
+    drawn = evaluate.evaluate_mujoco(policy, "flat", episodes=2, seed=1, num_steps=2, randomization=weak)
+    config = evaluate.env_config_for(policy, "flat")
+    model = scene.build_model("flat", config.sim)
+    act = np.flatnonzero(model.actuator_biastype == mujoco.mjtBias.mjBIAS_AFFINE)
+    model.actuator_gainprm[act, 0] *= 0.5
+    model.actuator_biasprm[act, 1] *= 0.5
+    offsets = evaluate.start_offsets(config, 2, 1)
+    for i, x0 in enumerate(offsets):
+        ep = evaluate.run_episode(policy, model, config, float(x0), 2)
+        assert drawn.distance[i] == pytest.approx(ep.distance, abs=1e-6)  # float32 draws
+    nominal = evaluate.evaluate_mujoco(policy, "flat", episodes=2, seed=1, num_steps=2)
+    assert np.abs(drawn.distance - nominal.distance).max() > 1e-3
+
+    reader = deploy.Policy.load(COMMITTED_POLICY)  # a trained policy: its action depends on the window
+    noisy = dataclasses.replace(weak, kp_scale=(1, 1), imu_noise_std=2.0, imu_bias_std=2.0)
+    quiet = evaluate.evaluate_mujoco(reader, "flat", episodes=1, seed=0, num_steps=3)
+    sensed = evaluate.evaluate_mujoco(reader, "flat", episodes=1, seed=0, num_steps=3, randomization=noisy)
+    assert abs(sensed.distance[0] - quiet.distance[0]) > 1e-4
+
+
 def test_evaluate_cli_rejects_bad_stochastic_or_randomize(zero_policy_dir, capsys):
     assert evaluate.main([str(zero_policy_dir), "--backend", "mujoco", "--stochastic"]) == 2
-    assert "need --backend mjx" in capsys.readouterr().err
+    assert "needs --backend mjx" in capsys.readouterr().err
+    assert evaluate.main([str(zero_policy_dir), "--backend", "mjx", "--randomize", "--video", "x.gif"]) == 2
+    assert "--backend mujoco" in capsys.readouterr().err
     assert evaluate.main([str(zero_policy_dir), "--backend", "mjx", "--randomize", "gravity=1,2"]) == 2
     assert "FIELD one of" in capsys.readouterr().err
     assert evaluate.main([str(zero_policy_dir), "--backend", "mjx", "--randomize", "kp_scale=1.2,0.8"]) == 2

@@ -176,24 +176,29 @@ def test_evaluation_is_nominal_for_a_randomised_policy(tmp_path):
     np.testing.assert_array_equal(np.asarray(sensed), np.asarray(window))
 
 
-def test_native_models_carry_the_mjx_draws_and_change_nothing_else(env):
-    """randomize.native_models: copies of the MuJoCo model with the robot fields MJX draws for the same keys;
-    the source model stays nominal; platform ranges are refused (native falls follow the TerrainConfig)."""
+
+def test_native_episodes_carry_the_mjx_draws(env, randomized):
+    """randomize.native_episodes: per key, a MuJoCo model with the robot fields MJX draws for that key and a
+    terrain whose platforms have the drawn heights (its model's boxes equal MJX's); the source stays nominal."""
     import mujoco
-    robot_only = dataclasses.replace(RandomizationConfig(), platform_height_scale=(1.0, 1.0))
-    keys = jax.random.split(jax.random.PRNGKey(3), 3)
-    sys_v, _ = randomize.make_randomization_fn(env.mj_model, robot_only)(env.sys, rng=keys)
-    nominal_mass = env.mj_model.body_mass.copy()
-    models = randomize.native_models(env.mj_model, robot_only, keys)
-    assert len(models) == 3
-    for i, model in enumerate(models):
-        for field in randomize.NATIVE_FIELDS:
-            np.testing.assert_allclose(getattr(model, field), np.asarray(getattr(sys_v, field))[i], rtol=1e-6)
-        np.testing.assert_array_equal(model.geom_size, env.mj_model.geom_size)
-    assert not np.allclose(models[0].body_mass, models[1].body_mass)
-    np.testing.assert_array_equal(env.mj_model.body_mass, nominal_mass)
-    data = mujoco.MjData(models[0])  # a usable model
-    mujoco.mj_step(models[0], data)
+    from op3mjx import scene
+    _, sys_v, _ = randomized
+    keys = jax.random.split(jax.random.PRNGKey(0), N)  # the keys of the `randomized` fixture
+    nominal = scene.build_model(env.config.terrain, env.config.sim)
+    episodes = randomize.native_episodes(env.config.terrain, env.config.sim, RandomizationConfig(), keys)
+    platforms = randomize.targets(nominal).platforms
+    base = scene.get_terrain(env.config.terrain)
+    for i, (terrain, model) in enumerate(episodes):
+        for field in randomize.NATIVE_FIELDS + ("geom_size", "geom_pos"):
+            np.testing.assert_allclose(getattr(model, field), np.asarray(getattr(sys_v, field))[i], rtol=1e-5,
+                                       atol=1e-7, err_msg=field)
+        ratio = np.asarray(terrain.platform_heights) / np.asarray(base.platform_heights)
+        assert ((ratio >= 0.75) & (ratio <= 1.25)).all() and terrain.finish_x == base.finish_x
+        np.testing.assert_allclose(model.geom_size[platforms, 2] * 2, terrain.heights, rtol=1e-6)
+    assert not np.allclose(episodes[0][1].body_mass, episodes[1][1].body_mass)
+    np.testing.assert_array_equal(nominal.body_mass, scene.build_model(env.config.terrain, env.config.sim).body_mass)
+    data = mujoco.MjData(episodes[0][1])  # a usable model
+    mujoco.mj_step(episodes[0][1], data)
     assert np.isfinite(data.qpos).all()
-    with pytest.raises(ValueError, match="platform_height_scale"):
-        randomize.native_models(env.mj_model, RandomizationConfig(), keys)
+    flat = randomize.native_episodes("flat", env.config.sim, RandomizationConfig(), keys[:2])
+    assert [t.name for t, _ in flat] == ["flat", "flat"]

@@ -128,6 +128,10 @@ def test_randomized_report_runs_every_episode_in_its_drawn_robot(tmp_path, capsy
 
     assert cli.main(args[:-1] + ["imu_bias_std=0.1", "--resume"]) == 2
     assert "randomization" in capsys.readouterr().err
-    assert cli.main(args + ["--backend", "mujoco", "--overwrite"]) == 2
-    assert "needs --backend mjx" in capsys.readouterr().err
+    native = tmp_path / "native"  # the same robots in native MuJoCo
+    assert cli.main(args[:10] + [str(native)] + args[11:] + ["--backend", "mujoco"]) == 0
+    native_report = json.loads((native / "report.json").read_text())
+    assert native_report["backend"] == "mujoco" and native_report["randomization"] == report["randomization"]
+    (native_row,) = native_report["rows"]
+    assert native_row["default"]["mean_distance_m"] == pytest.approx(row["default"]["mean_distance_m"], abs=0.01)
     assert cli.main(args[:-1] + ["gravity=1,2", "--overwrite"]) == 2 and "FIELD one of" in capsys.readouterr().err
