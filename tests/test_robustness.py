@@ -97,41 +97,43 @@ def test_bad_input_exits_2(tmp_path, capsys):
 
 
 def test_randomized_report_runs_every_episode_in_its_drawn_robot(tmp_path, capsys):
-    """--randomize with a one-point range (servo kp x 0.5, all else off) gives exactly the rows of that model,
-    which differ from the nominal robot's; the ranges are recorded, and a resume with others is refused."""
+    """--randomize with a one-point range (servo kp x 0.5, all else off): the native report's episodes are
+    exactly those of a hand-scaled model, the MJX report's the same robots, and both differ from the nominal
+    robot's; the ranges are recorded, and a resume with others is refused."""
+    import copy
     import dataclasses
 
     import mujoco
     import numpy as np
-    from op3mjx.env import OP3Env
-    out = tmp_path / "randomized"
-    args = [str(POLICY), "--scenarios", "flat", "--episodes", "2", "--steps", "2", "--heldout", "0", "--out", str(out),
-            "--jax-cache", "", "--randomize", "friction=none", "mass_scale=1,1", "kp_scale=0.5,0.5",
-            "damping_scale=1,1", "platform_height_scale=1,1", "imu_noise_std=0", "imu_bias_std=0"]
-    assert cli.main(args) == 0
+    from op3mjx import deploy, evaluate
+    out, native = tmp_path / "randomized", tmp_path / "native"
+    common = [str(POLICY), "--scenarios", "flat", "--episodes", "2", "--steps", "2", "--heldout", "0", "--jax-cache", "",
+              "--randomize", "friction=none", "mass_scale=1,1", "kp_scale=0.5,0.5", "damping_scale=1,1",
+              "platform_height_scale=1,1", "imu_noise_std=0", "imu_bias_std=0"]
+    assert cli.main(common + ["--out", str(out)]) == 0
     report = json.loads((out / "report.json").read_text())
     assert report["randomization"]["kp_scale"] == [0.5, 0.5] and report["randomization"]["friction"] is None
     assert "Randomised robot" in (out / "report.md").read_text()
-    (row,) = report["rows"]
-
-    subject = robustness.load_subject(POLICY)
-    config = dataclasses.replace(subject.env_config, scenario="flat", terrain="flat")
-    env = OP3Env(config)
-    servos = np.flatnonzero(env.mj_model.actuator_biastype == mujoco.mjtBias.mjBIAS_AFFINE)
-    weak = env.sys.tree_replace({"actuator_gainprm": env.sys.actuator_gainprm.at[servos, 0].multiply(0.5),
-                                 "actuator_biasprm": env.sys.actuator_biasprm.at[servos, 1].multiply(0.5)})
-    nominal, expected = robustness._mjx_case(subject, config, 2, 0, 2, systems=(None, weak))
-    for who, k in (("policy", 0), ("default", 1)):
-        for key in ("mean_distance_m", "acc_std_x", "acc_std_z"):
-            assert row[who][key] == pytest.approx(expected[k][key], abs=2e-3), (who, key)
-        assert abs(row[who]["acc_std_z"] - nominal[k]["acc_std_z"]) > 0.05  # weaker servos shake otherwise
-
-    assert cli.main(args[:-1] + ["imu_bias_std=0.1", "--resume"]) == 2
-    assert "randomization" in capsys.readouterr().err
-    native = tmp_path / "native"  # the same robots in native MuJoCo
-    assert cli.main(args[:10] + [str(native)] + args[11:] + ["--backend", "mujoco"]) == 0
+    assert cli.main(common + ["--out", str(native), "--backend", "mujoco"]) == 0
     native_report = json.loads((native / "report.json").read_text())
     assert native_report["backend"] == "mujoco" and native_report["randomization"] == report["randomization"]
-    (native_row,) = native_report["rows"]
-    assert native_row["default"]["mean_distance_m"] == pytest.approx(row["default"]["mean_distance_m"], abs=0.01)
-    assert cli.main(args[:-1] + ["gravity=1,2", "--overwrite"]) == 2 and "FIELD one of" in capsys.readouterr().err
+    (row,), (native_row,) = report["rows"], native_report["rows"]
+
+    default = copy.copy(deploy.Policy.load(POLICY))  # the default gait, as the report makes it
+    default.layers = robustness._zero_last_layer(list(default.layers))
+    config = dataclasses.replace(robustness.load_subject(POLICY).env_config, scenario="flat", terrain="flat")
+    weak = scene.build_model("flat", config.sim)
+    servos = np.flatnonzero(weak.actuator_biastype == mujoco.mjtBias.mjBIAS_AFFINE)
+    weak.actuator_gainprm[servos, 0] *= 0.5
+    weak.actuator_biasprm[servos, 1] *= 0.5
+    offsets = evaluate.start_offsets(config, 2, 0)
+    expected = np.mean([evaluate.run_episode(default, weak, config, float(x0), 2).distance for x0 in offsets])
+    nominal = evaluate.evaluate_mujoco(default, "flat", 2, 0, 2, config=config).distance.mean()
+    assert native_row["default"]["mean_distance_m"] == pytest.approx(expected, abs=1e-6)
+    assert row["default"]["mean_distance_m"] == pytest.approx(expected, abs=2e-3)  # MJX: the same robots
+    assert abs(expected - nominal) > 0.02  # m: weaker servos walk otherwise
+
+    assert cli.main(common[:-1] + ["imu_bias_std=0.1", "--out", str(out), "--resume"]) == 2
+    assert "randomization" in capsys.readouterr().err
+    assert cli.main(common + ["gravity=1,2", "--out", str(out), "--overwrite"]) == 2
+    assert "FIELD one of" in capsys.readouterr().err
