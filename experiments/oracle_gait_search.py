@@ -341,6 +341,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         robots = evaluate.randomization_with(
             dataclasses.replace(randomize.RandomizationConfig(), platform_height_scale=(1.0, 1.0)), args.randomize)
+        if tuple(robots.platform_height_scale) != (1.0, 1.0):
+            raise ValueError("--randomize-robot draws the robot only (platform_height_scale stays 1,1): "
+                             "--height-scales varies the platforms")
         robot_keys = jax.random.split(jax.random.PRNGKey(args.seed), max(args.randomize_robot, 1))
         policy = deploy.Policy.load(POLICY_DIR)
         setups = []
@@ -349,9 +352,6 @@ def main(argv: list[str] | None = None) -> int:
                 config = EnvConfig(terrain=terrain, preprocess=policy.preprocessing)
                 model = scene.build_model(terrain, config.sim)
                 if args.randomize_robot:
-                    if tuple(robots.platform_height_scale) != (1.0, 1.0):
-                        raise ValueError("--randomize-robot draws the robot only (platform_height_scale stays 1,1): "
-                                         "--height-scales varies the platforms")
                     model = [m for _, m in randomize.native_episodes(terrain, config.sim, robots, robot_keys)]
                 setups.append((terrain.name, model, config))
     except ValueError as err:

@@ -138,7 +138,8 @@ _JAX_ACTIVATIONS = {
 def jax_policy_apply(policy: deploy.Policy, stochastic: bool = False) -> tuple[Callable, tuple]:
     """(`apply(params, obs, key) -> action`, params): the exported normaliser + MLP + tanh(loc) in jax.numpy
     (float32) with its weights as an argument; params = (mean, std, [(kernel, bias), ...]). `stochastic`:
-    a sample tanh(loc + scale * N(0, 1)), scale = softplus(raw) + 0.001, as training explores."""
+    a sample tanh(loc + scale * N(0, 1)), scale = softplus(raw) + train.MIN_STD, as training explores."""
+    from op3mjx.train import MIN_STD
     act, size = _JAX_ACTIVATIONS[policy.activation], policy.action_size
 
     def apply(params, obs, key):
@@ -150,7 +151,7 @@ def jax_policy_apply(policy: deploy.Policy, stochastic: bool = False) -> tuple[C
                 h = act(h)
         loc = h[..., :size]
         if stochastic:
-            scale = jax.nn.softplus(h[..., size:]) + 0.001
+            scale = jax.nn.softplus(h[..., size:]) + MIN_STD
             loc = loc + scale * jax.random.normal(key, loc.shape, loc.dtype)
         return jnp.tanh(loc)
 
@@ -384,11 +385,15 @@ def _overlay_updater(recorder, policy: deploy.Policy, config: EnvConfig, num_ste
 
 
 # ----- MJX -----
+def trained_randomization(policy: deploy.Policy) -> RandomizationConfig | None:
+    """The randomisation ranges the policy trained with (policy.json env.randomization), None if none."""
+    return env_config_from_dict(dict(policy.spec["env"])).randomization if policy.spec.get("env") else None
+
+
 def training_randomization(policy: deploy.Policy, overrides: Sequence[str] = ()) -> RandomizationConfig:
-    """The randomisation ranges the policy trained with (policy.json env.randomization; `op3mjx.randomize`'s
-    defaults if it trained without), with `overrides` applied (`randomization_with`)."""
-    stored = env_config_from_dict(dict(policy.spec["env"])).randomization if policy.spec.get("env") else None
-    return randomization_with(stored, overrides)
+    """`trained_randomization` (`op3mjx.randomize`'s defaults if it trained without), with `overrides`
+    applied (`randomization_with`)."""
+    return randomization_with(trained_randomization(policy), overrides)
 
 
 def randomization_with(stored: RandomizationConfig | None, overrides: Sequence[str] = ()) -> RandomizationConfig:

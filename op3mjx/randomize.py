@@ -130,7 +130,6 @@ def make_randomization_fn(mj_model: mujoco.MjModel, config: RandomizationConfig)
     return functools.partial(randomize_model, config=config, where=targets(mj_model))
 
 
-
 NATIVE_FIELDS = ("pair_friction", "body_mass", "body_inertia", "actuator_gainprm", "actuator_biasprm", "dof_damping")
 
 
@@ -149,7 +148,7 @@ def native_episodes(terrain, sim, config: RandomizationConfig, rng: jax.Array) -
     drawn = [f for f in NATIVE_FIELDS if getattr(in_axes, f) == 0]
     values = {f: np.asarray(getattr(batched, f)) for f in drawn}
     heights = None
-    if getattr(in_axes, "geom_size") == 0:  # platform i's height scale, from the drawn box sizes
+    if in_axes.geom_size == 0:  # platform i's height scale, from the drawn box sizes
         heights = np.asarray(batched.geom_size)[:, where.platforms, 2] / base.geom_size[where.platforms, 2]
     out = []
     for i in range(len(rng)):

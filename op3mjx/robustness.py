@@ -75,9 +75,8 @@ def _policy_dir_subject(path: Path) -> Subject:
     policy = deploy.Policy.load(path)  # FileNotFoundError / PolicyFormatError (a ValueError)
     apply, params = evaluate.jax_policy_apply(policy)
     default = (params[0], params[1], _zero_last_layer(params[2]))
-    stored = policy.spec.get("env") or {}
-    trained = evaluate.env_config_from_dict(dict(stored)).randomization if stored else None
-    return Subject(str(path), "policy_dir", evaluate.env_config_for(policy), apply, params, default, policy, trained)
+    return Subject(str(path), "policy_dir", evaluate.env_config_for(policy), apply, params, default, policy,
+                   evaluate.trained_randomization(policy))
 
 
 def _run_dir_subject(path: Path) -> Subject:
@@ -198,7 +197,7 @@ def run(subject: Subject, scenario_names: Sequence[str], episodes: int = 128, se
     head = {"format": "op3mjx.robustness/1", "subject": subject.path, "subject_kind": subject.kind,
             "training_terrain": training_terrain.name, "backend": backend, "episodes": episodes, "seed": seed,
             "steps": steps or base.episode_steps,
-            "randomization": None if randomization is None else run_io.jsonable(dataclasses.asdict(randomization))}
+            "randomization": None if randomization is None else run_io.jsonable(randomization)}
     rows = [] if previous is None else [r for r in resumable_rows(previous, head) if r["case"] in wanted]
     for r in rows:
         r.setdefault("device", previous.get("device"))
