@@ -80,6 +80,7 @@ from op3mjx import env as env_lib
 from op3mjx import preprocess as preprocess_lib
 from op3mjx import gait, run_io, scene
 from op3mjx.algos import ALGORITHMS, CheckpointError, CheckpointMismatchError
+from op3mjx.algos.base import MIN_STD, raw_scale, with_exploration_std  # noqa: F401 (train.X for users)
 
 FORMAT = "op3mjx.train/1"
 PHYSICS_STEPS_PER_ENV_STEP = env_lib.WINDOW  # 128 physics steps per gait (env) step
@@ -150,8 +151,10 @@ class RunConfig:
       `paper_x4`) or fine-tuning in a scenario. Same network and observation size required; optimiser state
       and step count start fresh. A resumed run continues from its checkpoint instead. Not for ppo_brax;
       not part of the run's identity.
-    init_std: with init_from, the exploration std (pre-tanh) the warm-started policy starts with, the same in
-      every state (`with_exploration_std`); None keeps the one it had. Not part of the run's identity.
+    init_std: the exploration std (pre-tanh) the policy starts with, the same in every state
+      (`with_exploration_std`), of the warm start or of a fresh init (whose std is otherwise softplus(0) ~ 0.69,
+      enough to topple the open-loop gait); None keeps the one it has. Not for ppo_brax; a resumed run
+      continues from its checkpoint (so it is not part of the run's identity).
     """
 
     algo: str
@@ -174,7 +177,7 @@ class RunConfig:
     randomize: bool = False  # per-env domain randomisation (op3mjx.randomize), default ranges
     time_budget_s: float | None = None  # stop training after this wall-clock (s, compile included); not ppo_brax
     init_from: str | None = None  # warm start from this finished run dir's params; not ppo_brax
-    init_std: float | None = None  # with init_from: its starting exploration std (pre-tanh)
+    init_std: float | None = None  # the starting exploration std (pre-tanh); not ppo_brax
 
 
 @dataclasses.dataclass(frozen=True)
@@ -469,8 +472,8 @@ def validate(config: RunConfig) -> Plan:
             raise RunConfigError(f"--init-from needs one of our training loops ({', '.join(LOOP_ALGOS)}), "
                                  f"not {algo}")
     if cfg.init_std is not None:
-        if cfg.init_from is None:
-            raise RunConfigError("init_std (--init-std) needs --init-from (a fresh policy's std is a network setting)")
+        if algo not in LOOP_ALGOS:
+            raise RunConfigError(f"--init-std needs one of our training loops ({', '.join(LOOP_ALGOS)}), not {algo}")
         if not isinstance(cfg.init_std, numbers.Real) or not MIN_STD < cfg.init_std < 100:
             raise RunConfigError(f"init_std (--init-std) must be a number in ({MIN_STD}, 100), got {cfg.init_std!r}")
 
@@ -822,28 +825,6 @@ class LoadedRun:
     info: dict  # policy.json
 
 
-MIN_STD = 0.001  # brax NormalTanhDistribution: std = softplus(raw) + MIN_STD
-
-
-def raw_scale(std: float) -> float:
-    """The pre-softplus network output that gives pre-tanh std `std` (floored just above MIN_STD)."""
-    return float(np.log(np.expm1(max(std - MIN_STD, 1e-6))))
-
-
-def with_exploration_std(params: tuple, std: float) -> tuple:
-    """(normalizer, policy, value) params whose tanh-normal policy has pre-tanh std `std` in every state:
-    the last layer's scale half (outputs A..2A) gets zero weights and the bias `raw_scale(std)`; the means
-    (loc) and the value network are unchanged."""
-    import jax.numpy as jnp
-    normalizer, policy, value = params
-    layers = policy["params"]
-    last = max(layers, key=lambda name: int(name.rsplit("_", 1)[1]))
-    kernel, bias = jnp.asarray(layers[last]["kernel"]), jnp.asarray(layers[last]["bias"])
-    size = bias.shape[0] // 2
-    head = {"kernel": kernel.at[:, size:].set(0.0), "bias": bias.at[size:].set(raw_scale(std))}
-    return normalizer, {**policy, "params": {**layers, last: head}}, value
-
-
 def load_run(run_dir: str | os.PathLike) -> LoadedRun:
     """Rebuilds the networks of a run dir and loads its trained params."""
     from brax.training.agents.ppo import networks as ppo_networks
@@ -1180,12 +1161,12 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
         kwargs.update(num_evals=cfg.num_evals, run_evals=cfg.train_eval_envs > 0,
                       num_eval_envs=max(cfg.train_eval_envs, 1), checkpoint_dir=str(out / CHECKPOINT_SUBDIR),
                       checkpoint_every=cfg.checkpoint_every, resume=True, max_to_keep=MAX_CHECKPOINTS,
-                      time_budget_s=cfg.time_budget_s)
+                      time_budget_s=cfg.time_budget_s, init_std=cfg.init_std)
         if cfg.init_from is not None and not resuming:
             kwargs["init_params"] = load_run(cfg.init_from).params
-            if cfg.init_std is not None:
-                kwargs["init_params"] = with_exploration_std(kwargs["init_params"], cfg.init_std)
-            _log(f"warm start from {cfg.init_from}" + ("" if cfg.init_std is None else f", exploration std {cfg.init_std}"))
+        if not resuming and (cfg.init_from is not None or cfg.init_std is not None):
+            _log(("a fresh policy" if cfg.init_from is None else f"warm start from {cfg.init_from}")
+                 + ("" if cfg.init_std is None else f", exploration std {cfg.init_std}"))
     else:
         if cfg.checkpoint_every is not None:
             _log("ppo_brax does not checkpoint (no exact resume): --checkpoint-every is ignored")
@@ -1311,8 +1292,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="start from the trained params of this finished run (same network and observation "
                         "size; e.g. a curriculum stage); not for ppo_brax")
     p.add_argument("--init-std", type=float, default=None, metavar="STD",
-                   help="with --init-from: start exploring with this pre-tanh action std in every state "
-                        "(default: the warm start's own)")
+                   help="start exploring with this pre-tanh action std in every state, from a fresh init or "
+                        "--init-from (default: the warm start's own, a fresh init's ~0.69); not for ppo_brax")
     p.add_argument("--randomize", action="store_true",
                    help="per-env domain randomisation (op3mjx.randomize; ranges: --set env.randomization.<field>)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -26,6 +26,7 @@ import subprocess
 import sys
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 import pytest
@@ -286,3 +287,28 @@ def test_warm_start_continues_from_the_given_params():
         probe.train_probe("ppo", per_update, init_params=trained[:2])
     with pytest.raises(ValueError, match="init_params"):
         probe.train_probe("ppo", per_update, init_params=(trained[0], trained[2], trained[2]))
+
+
+def test_init_std_sets_the_starting_exploration_std():
+    """init_std: the fresh policy (and a warm start) explores with that pre-tanh std in every state, with the
+    fresh init's means; a std at or below brax's floor is refused."""
+    from brax.training.acme import running_statistics
+    from op3mjx.algos.probe import PointMass, probe_network_factory
+    cfg = ALGORITHMS["ppo"].config_cls(**probe.PROBE_HPARAMS["ppo"])
+    per_update = probe.PROBE_COMMON["num_envs"] * cfg.unroll_length
+    _, fresh, _ = probe.train_probe("ppo", per_update, num_evals=1, learning_rate=1e-12)
+    _, narrow, _ = probe.train_probe("ppo", per_update, num_evals=1, learning_rate=1e-12, init_std=0.05)
+    _, warm, _ = probe.train_probe("ppo", per_update, num_evals=1, learning_rate=1e-12, init_params=fresh,
+                                   init_std=0.2)
+    env = PointMass()
+    nets = probe_network_factory(env.observation_size, env.action_size, running_statistics.normalize)
+    obs = jnp.asarray(np.random.default_rng(0).normal(size=(9, env.observation_size)) * 2, jnp.float32)
+
+    def dist(params):  # one normaliser for all: the runs saw different observations
+        return nets.parametric_action_distribution.create_dist(nets.policy_network.apply(fresh[0], params[1], obs))
+    for params, std in ((narrow, 0.05), (warm, 0.2)):
+        np.testing.assert_allclose(np.asarray(dist(params).scale), std, rtol=1e-4)
+        np.testing.assert_allclose(np.asarray(dist(params).loc), np.asarray(dist(fresh).loc), atol=1e-5)
+    assert np.mean(np.asarray(dist(fresh).scale)) > 0.3  # the default is about softplus(0) = 0.69
+    with pytest.raises(ValueError, match="init_std"):
+        probe.train_probe("ppo", per_update, init_std=0.001)

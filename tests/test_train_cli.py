@@ -486,7 +486,7 @@ def test_init_from_warm_starts_and_refuses_params_that_do_not_fit(tiny_run, tmp_
 
 def test_init_std_sets_the_warm_start_exploration_std(tiny_run, tmp_path, capsys):
     """--init-std: brax's tanh-normal of the warm start has that std in every state, the same means and the
-    same value network; without --init-from, or out of range, it is refused."""
+    same value network; out of range, or with ppo_brax, it is refused."""
     run = train.load_run(tiny_run)
     nets = train.build_networks(run.network, run.observation_size, run.action_size)
     obs = jnp.asarray(np.random.default_rng(1).normal(size=(7, run.observation_size)) * 3, jnp.float32)
@@ -500,7 +500,7 @@ def test_init_std_sets_the_warm_start_exploration_std(tiny_run, tmp_path, capsys
     assert not np.allclose(np.asarray(before.scale), 0.05, rtol=0.2)  # it did change
     for x, y in zip(jax.tree_util.tree_leaves(run.params[2]), jax.tree_util.tree_leaves(changed[2])):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    for extra, message in ((["--init-std", "0.1"], r"--init-std\) needs --init-from"),
+    for extra, message in ((["--init-std", "0.1", "--algo", "ppo_brax"], r"--init-std needs one of our training loops"),
                            (["--init-from", tiny_run, "--init-std", "0"], r"must be a number in")):
         rc = train.main([str(x) for x in TINY + ["--out", tmp_path / "refused", *extra]])
         err = capsys.readouterr().err

@@ -29,8 +29,12 @@ import dataclasses
 from typing import Any, Callable, Dict, NamedTuple, Optional, Tuple
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 
 Metrics = Dict[str, jax.Array]
+
+MIN_STD = 0.001  # brax NormalTanhDistribution: std = softplus(raw) + MIN_STD
 
 
 class Algorithm(NamedTuple):
@@ -92,3 +96,21 @@ def check_nonnegative(**values: Any) -> None:
     for name, v in values.items():
         if v is None or v < 0:
             raise ValueError(f"{name} must be >= 0, got {v!r}")
+
+
+def raw_scale(std: float) -> float:
+    """The pre-softplus network output that gives pre-tanh std `std` (floored just above MIN_STD)."""
+    return float(np.log(np.expm1(max(std - MIN_STD, 1e-6))))
+
+
+def with_exploration_std(params: tuple, std: float) -> tuple:
+    """(normalizer, policy, value) params whose tanh-normal policy has pre-tanh std `std` in every state:
+    the last layer's scale half (outputs A..2A) gets zero weights and the bias `raw_scale(std)`; the means
+    (loc) and the value network are unchanged."""
+    normalizer, policy, value = params
+    layers = policy["params"]
+    last = max(layers, key=lambda name: int(name.rsplit("_", 1)[1]))
+    kernel, bias = jnp.asarray(layers[last]["kernel"]), jnp.asarray(layers[last]["bias"])
+    size = bias.shape[0] // 2
+    head = {"kernel": kernel.at[:, size:].set(0.0), "bias": bias.at[size:].set(raw_scale(std))}
+    return normalizer, {**policy, "params": {**layers, last: head}}, value

@@ -320,6 +320,7 @@ def train(
     max_to_keep: Optional[int] = 3,
     time_budget_s: Optional[float] = None,
     init_params: Optional[Tuple[Any, Any, Any]] = None,
+    init_std: Optional[float] = None,
     **hyperparams: Any,
 ):
     """Train ``algorithm`` on ``environment`` (see module docstring).
@@ -356,6 +357,9 @@ def train(
         instead of a fresh init (warm start, e.g. a terrain curriculum); the
         optimiser state, step count and key are fresh.  A checkpoint in
         ``checkpoint_dir`` (``resume=True``) takes precedence.
+      init_std: pre-tanh exploration std the starting policy (fresh or
+        ``init_params``) has in every state (``base.with_exploration_std``);
+        None: the network's own.  A restored checkpoint takes precedence.
 
     Returns:
       ``(make_policy, (normalizer_params, policy_params, value_params),
@@ -427,6 +431,11 @@ def train(
             update_step=jnp.zeros((), jnp.int32), key=key_train)
 
     ts_host = _host(init_train_state(key_policy, key_value, key_train))
+    if init_std is not None:
+        if not init_std > base.MIN_STD:
+            raise ValueError(f"init_std must be > {base.MIN_STD}, got {init_std!r}")
+        init_params = base.with_exploration_std(
+            _inference_params(ts_host) if init_params is None else init_params, init_std)
     if init_params is not None:
         ts_host = _warm_start(algorithm, config, ts_host, init_params)
     env_host = _merge_envs(env_state)
