@@ -155,6 +155,9 @@ class RunConfig:
       (`with_exploration_std`), of the warm start or of a fresh init (whose std is otherwise softplus(0) ~ 0.69,
       enough to topple the open-loop gait); None keeps the one it has. Not for ppo_brax; a resumed run
       continues from its checkpoint (so it is not part of the run's identity).
+    init_zero_mean: the fresh policy starts at mean action 0 in every state, i.e. at the default gait
+      (`with_zero_mean`), and learns adjustments from there (with init_std, a narrow exploration around it).
+      Not with init_from or ppo_brax; not part of the run's identity.
     """
 
     algo: str
@@ -178,6 +181,7 @@ class RunConfig:
     time_budget_s: float | None = None  # stop training after this wall-clock (s, compile included); not ppo_brax
     init_from: str | None = None  # warm start from this finished run dir's params; not ppo_brax
     init_std: float | None = None  # the starting exploration std (pre-tanh); not ppo_brax
+    init_zero_mean: bool = False  # a fresh policy starts at the default gait (mean action 0); not ppo_brax
 
 
 @dataclasses.dataclass(frozen=True)
@@ -476,6 +480,11 @@ def validate(config: RunConfig) -> Plan:
             raise RunConfigError(f"--init-std needs one of our training loops ({', '.join(LOOP_ALGOS)}), not {algo}")
         if not isinstance(cfg.init_std, numbers.Real) or not MIN_STD < cfg.init_std < 100:
             raise RunConfigError(f"init_std (--init-std) must be a number in ({MIN_STD}, 100), got {cfg.init_std!r}")
+    if not isinstance(cfg.init_zero_mean, bool):
+        raise RunConfigError(f"init_zero_mean must be a bool, got {cfg.init_zero_mean!r}")
+    if cfg.init_zero_mean and (cfg.init_from is not None or algo not in LOOP_ALGOS):
+        raise RunConfigError("--start-at-default-gait starts a fresh policy of one of our training loops "
+                             f"({', '.join(LOOP_ALGOS)}); not with --init-from or ppo_brax")
 
     # algorithm hyperparameters
     config_cls = ALGORITHMS[algo].config_cls
@@ -720,6 +729,8 @@ def to_argv(config: RunConfig) -> list[str]:
         argv += ["--init-from", str(c.init_from)]
     if c.init_std is not None:
         argv += ["--init-std", repr(float(c.init_std))]
+    if c.init_zero_mean:
+        argv.append("--start-at-default-gait")
     if c.resume:
         argv.append("--resume")
     return argv
@@ -1161,11 +1172,12 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
         kwargs.update(num_evals=cfg.num_evals, run_evals=cfg.train_eval_envs > 0,
                       num_eval_envs=max(cfg.train_eval_envs, 1), checkpoint_dir=str(out / CHECKPOINT_SUBDIR),
                       checkpoint_every=cfg.checkpoint_every, resume=True, max_to_keep=MAX_CHECKPOINTS,
-                      time_budget_s=cfg.time_budget_s, init_std=cfg.init_std)
+                      time_budget_s=cfg.time_budget_s, init_std=cfg.init_std, init_zero_mean=cfg.init_zero_mean)
         if cfg.init_from is not None and not resuming:
             kwargs["init_params"] = load_run(cfg.init_from).params
-        if not resuming and (cfg.init_from is not None or cfg.init_std is not None):
+        if not resuming and (cfg.init_from is not None or cfg.init_std is not None or cfg.init_zero_mean):
             _log(("a fresh policy" if cfg.init_from is None else f"warm start from {cfg.init_from}")
+                 + (" at the default gait (mean action 0)" if cfg.init_zero_mean else "")
                  + ("" if cfg.init_std is None else f", exploration std {cfg.init_std}"))
     else:
         if cfg.checkpoint_every is not None:
@@ -1294,6 +1306,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init-std", type=float, default=None, metavar="STD",
                    help="start exploring with this pre-tanh action std in every state, from a fresh init or "
                         "--init-from (default: the warm start's own, a fresh init's ~0.69); not for ppo_brax")
+    p.add_argument("--start-at-default-gait", action="store_true",
+                   help="a fresh policy starts at mean action 0 in every state (the default gait) and learns "
+                        "adjustments from there; not with --init-from or ppo_brax")
     p.add_argument("--randomize", action="store_true",
                    help="per-env domain randomisation (op3mjx.randomize; ranges: --set env.randomization.<field>)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -1320,7 +1335,8 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
                      episode_steps=args.episode_steps, eval_episodes=args.eval_episodes,
                      checkpoint_every=args.checkpoint_every, num_evals=args.num_evals,
                      train_eval_envs=args.train_eval_envs, eval_seed=args.eval_seed, randomize=args.randomize,
-                     time_budget_s=args.time_budget, init_from=args.init_from, init_std=args.init_std)
+                     time_budget_s=args.time_budget, init_from=args.init_from, init_std=args.init_std,
+                     init_zero_mean=args.start_at_default_gait)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -291,7 +291,8 @@ def test_warm_start_continues_from_the_given_params():
 
 def test_init_std_sets_the_starting_exploration_std():
     """init_std: the fresh policy (and a warm start) explores with that pre-tanh std in every state, with the
-    fresh init's means; a std at or below brax's floor is refused."""
+    fresh init's means; init_zero_mean: the fresh policy's mean action is 0 everywhere (the hidden layers
+    are the fresh init's). A std at or below brax's floor, and init_zero_mean with init_params, are refused."""
     from brax.training.acme import running_statistics
     from op3mjx.algos.probe import PointMass, probe_network_factory
     cfg = ALGORITHMS["ppo"].config_cls(**probe.PROBE_HPARAMS["ppo"])
@@ -300,6 +301,8 @@ def test_init_std_sets_the_starting_exploration_std():
     _, narrow, _ = probe.train_probe("ppo", per_update, num_evals=1, learning_rate=1e-12, init_std=0.05)
     _, warm, _ = probe.train_probe("ppo", per_update, num_evals=1, learning_rate=1e-12, init_params=fresh,
                                    init_std=0.2)
+    _, zero, _ = probe.train_probe("ppo", per_update, num_evals=1, learning_rate=1e-12, init_zero_mean=True,
+                                   init_std=0.3)
     env = PointMass()
     nets = probe_network_factory(env.observation_size, env.action_size, running_statistics.normalize)
     obs = jnp.asarray(np.random.default_rng(0).normal(size=(9, env.observation_size)) * 2, jnp.float32)
@@ -310,5 +313,12 @@ def test_init_std_sets_the_starting_exploration_std():
         np.testing.assert_allclose(np.asarray(dist(params).scale), std, rtol=1e-4)
         np.testing.assert_allclose(np.asarray(dist(params).loc), np.asarray(dist(fresh).loc), atol=1e-5)
     assert np.mean(np.asarray(dist(fresh).scale)) > 0.3  # the default is about softplus(0) = 0.69
+    np.testing.assert_allclose(np.asarray(dist(zero).loc), 0.0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(dist(zero).scale), 0.3, rtol=1e-4)
+    assert np.max(np.abs(np.asarray(dist(fresh).loc))) > 1e-2
+    first = sorted(zero[1]["params"])[0]  # hidden layers untouched
+    np.testing.assert_allclose(zero[1]["params"][first]["kernel"], fresh[1]["params"][first]["kernel"], atol=1e-6)
+    with pytest.raises(ValueError, match="init_zero_mean"):
+        probe.train_probe("ppo", per_update, init_zero_mean=True, init_params=fresh)
     with pytest.raises(ValueError, match="init_std"):
         probe.train_probe("ppo", per_update, init_std=0.001)

@@ -501,7 +501,8 @@ def test_init_std_sets_the_warm_start_exploration_std(tiny_run, tmp_path, capsys
     for x, y in zip(jax.tree_util.tree_leaves(run.params[2]), jax.tree_util.tree_leaves(changed[2])):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     for extra, message in ((["--init-std", "0.1", "--algo", "ppo_brax"], r"--init-std needs one of our training loops"),
-                           (["--init-from", tiny_run, "--init-std", "0"], r"must be a number in")):
+                           (["--init-from", tiny_run, "--init-std", "0"], r"must be a number in"),
+                           (["--init-from", tiny_run, "--start-at-default-gait"], r"not with --init-from")):
         rc = train.main([str(x) for x in TINY + ["--out", tmp_path / "refused", *extra]])
         err = capsys.readouterr().err
         assert rc == 2 and re.search(message, err), err
@@ -509,6 +510,9 @@ def test_init_std_sets_the_warm_start_exploration_std(tiny_run, tmp_path, capsys
                                                                     "--init-std", "0.1"]])
     argv = train.to_argv(train.config_from_args(args))
     assert argv[argv.index("--init-std") + 1] == "0.1"
+    args = train.build_parser().parse_args([str(x) for x in TINY + ["--out", tmp_path / "b", "--start-at-default-gait"]])
+    cfg = train.config_from_args(args)
+    assert cfg.init_zero_mean and "--start-at-default-gait" in train.to_argv(cfg)
 
 
 def test_default_gait_policy_is_the_policy_network_acting_exactly_zero():

@@ -321,6 +321,7 @@ def train(
     time_budget_s: Optional[float] = None,
     init_params: Optional[Tuple[Any, Any, Any]] = None,
     init_std: Optional[float] = None,
+    init_zero_mean: bool = False,
     **hyperparams: Any,
 ):
     """Train ``algorithm`` on ``environment`` (see module docstring).
@@ -360,6 +361,9 @@ def train(
       init_std: pre-tanh exploration std the starting policy (fresh or
         ``init_params``) has in every state (``base.with_exploration_std``);
         None: the network's own.  A restored checkpoint takes precedence.
+      init_zero_mean: the fresh policy's mean action is exactly 0 in every
+        state (``base.with_zero_mean``; the gait env's default gait) and
+        learning starts from there; not with ``init_params``.
 
     Returns:
       ``(make_policy, (normalizer_params, policy_params, value_params),
@@ -370,6 +374,8 @@ def train(
     t_begin = time.time()  # the time budget counts from here
     if time_budget_s is not None and not time_budget_s > 0:
         raise ValueError(f"time_budget_s must be > 0 seconds, got {time_budget_s}")
+    if init_zero_mean and init_params is not None:
+        raise ValueError("init_zero_mean starts a fresh policy at mean action 0; not with init_params")
     if isinstance(algorithm, str):
         if algorithm not in ALGORITHM_SPECS:
             raise ValueError(f"unknown algorithm {algorithm!r}; "
@@ -431,6 +437,8 @@ def train(
             update_step=jnp.zeros((), jnp.int32), key=key_train)
 
     ts_host = _host(init_train_state(key_policy, key_value, key_train))
+    if init_zero_mean:
+        init_params = base.with_zero_mean(_inference_params(ts_host))
     if init_std is not None:
         if not init_std > base.MIN_STD:
             raise ValueError(f"init_std must be > {base.MIN_STD}, got {init_std!r}")
