@@ -138,8 +138,8 @@ _JAX_ACTIVATIONS = {
 def jax_policy_apply(policy: deploy.Policy, stochastic: bool = False) -> tuple[Callable, tuple]:
     """(`apply(params, obs, key) -> action`, params): the exported normaliser + MLP + tanh(loc) in jax.numpy
     (float32) with its weights as an argument; params = (mean, std, [(kernel, bias), ...]). `stochastic`:
-    a sample tanh(loc + scale * N(0, 1)), scale = softplus(raw) + train.MIN_STD, as training explores."""
-    from op3mjx.train import MIN_STD
+    a sample tanh(loc + scale * N(0, 1)), scale = softplus(raw) + algos.base.MIN_STD, as training explores."""
+    from op3mjx.algos.base import MIN_STD
     act, size = _JAX_ACTIVATIONS[policy.activation], policy.action_size
 
     def apply(params, obs, key):

@@ -23,6 +23,7 @@ import optax
 
 from op3mjx import env as env_lib
 from op3mjx import run_io, train
+from op3mjx.algos.base import raw_scale
 
 ACTION_LIMIT = 0.99  # targets are clipped to |a| <= this before atanh (the policy's tanh never reaches 1)
 
@@ -116,7 +117,7 @@ def fit_warm_start(demos: Demonstrations, network: train.NetworkConfig, init_std
     normalizer = running_statistics.update(template[0], jnp.asarray(demos.obs))
     obs = jnp.asarray(demos.obs)
     pre_mean = jnp.arctanh(jnp.clip(jnp.asarray(demos.action), -ACTION_LIMIT, ACTION_LIMIT))
-    raw_std = jnp.full_like(pre_mean, train.raw_scale(init_std))
+    raw_std = jnp.full_like(pre_mean, raw_scale(init_std))
     ret = jnp.asarray(demos.ret)
 
     def policy_loss(p):

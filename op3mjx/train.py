@@ -7,7 +7,7 @@ CLI::
         [--set learning_rate=1e-3 --set env.step_length=0.02 --set net.policy_hidden_layer_sizes=64,64] \\
         [--episode-steps 50] [--eval-episodes 64] [--checkpoint-every 10] [--num-evals 20] [--resume] \\
         [--randomize [--set env.randomization.kp_scale=0.8,1.2]] [--set env.scenario=vibrating] \\
-        [--time-budget 300] [--init-from runs/earlier_stage]
+        [--time-budget 300] [--init-from runs/earlier_stage | --start-at-default-gait] [--init-std 0.1]
 
     python -m op3mjx.train --algo trpo --list-keys      # every --set key with its type and default
 
@@ -80,7 +80,7 @@ from op3mjx import env as env_lib
 from op3mjx import preprocess as preprocess_lib
 from op3mjx import gait, run_io, scene
 from op3mjx.algos import ALGORITHMS, CheckpointError, CheckpointMismatchError
-from op3mjx.algos.base import MIN_STD, raw_scale, with_exploration_std  # noqa: F401 (train.X for users)
+from op3mjx.algos.base import MIN_STD
 
 FORMAT = "op3mjx.train/1"
 PHYSICS_STEPS_PER_ENV_STEP = env_lib.WINDOW  # 128 physics steps per gait (env) step
@@ -152,11 +152,11 @@ class RunConfig:
       and step count start fresh. A resumed run continues from its checkpoint instead. Not for ppo_brax;
       not part of the run's identity.
     init_std: the exploration std (pre-tanh) the policy starts with, the same in every state
-      (`with_exploration_std`), of the warm start or of a fresh init (whose std is otherwise softplus(0) ~ 0.69,
+      (`algos.base.with_exploration_std`), of the warm start or of a fresh init (whose std is otherwise softplus(0) ~ 0.69,
       enough to topple the open-loop gait); None keeps the one it has. Not for ppo_brax; a resumed run
       continues from its checkpoint (so it is not part of the run's identity).
     init_zero_mean: the fresh policy starts at mean action 0 in every state, i.e. at the default gait
-      (`with_zero_mean`), and learns adjustments from there (with init_std, a narrow exploration around it).
+      (`algos.base.with_zero_mean`), and learns adjustments from there (with init_std, a narrow exploration around it).
       Not with init_from or ppo_brax; not part of the run's identity.
     """
 

@@ -28,6 +28,7 @@ import pytest
 
 from op3mjx import env as env_lib
 from op3mjx import run_io, train
+from op3mjx.algos.base import with_exploration_std
 
 REPO = Path(__file__).resolve().parent.parent
 NUM_ENVS, UNROLL, UPDATES = 4, 2, 8
@@ -490,7 +491,7 @@ def test_init_std_sets_the_warm_start_exploration_std(tiny_run, tmp_path, capsys
     run = train.load_run(tiny_run)
     nets = train.build_networks(run.network, run.observation_size, run.action_size)
     obs = jnp.asarray(np.random.default_rng(1).normal(size=(7, run.observation_size)) * 3, jnp.float32)
-    changed = train.with_exploration_std(run.params, 0.05)
+    changed = with_exploration_std(run.params, 0.05)
 
     def dist(params):
         return nets.parametric_action_distribution.create_dist(nets.policy_network.apply(params[0], params[1], obs))
