@@ -376,6 +376,8 @@ def train(
         raise ValueError(f"time_budget_s must be > 0 seconds, got {time_budget_s}")
     if init_zero_mean and init_params is not None:
         raise ValueError("init_zero_mean starts a fresh policy at mean action 0; not with init_params")
+    if init_std is not None and not init_std > base.MIN_STD:
+        raise ValueError(f"init_std must be > {base.MIN_STD}, got {init_std!r}")
     if isinstance(algorithm, str):
         if algorithm not in ALGORITHM_SPECS:
             raise ValueError(f"unknown algorithm {algorithm!r}; "
@@ -440,8 +442,6 @@ def train(
     if init_zero_mean:
         init_params = base.with_zero_mean(_inference_params(ts_host))
     if init_std is not None:
-        if not init_std > base.MIN_STD:
-            raise ValueError(f"init_std must be > {base.MIN_STD}, got {init_std!r}")
         init_params = base.with_exploration_std(
             _inference_params(ts_host) if init_params is None else init_params, init_std)
     if init_params is not None:
