@@ -103,33 +103,27 @@ def raw_scale(std: float) -> float:
     return float(np.log(np.expm1(max(std - MIN_STD, 1e-6))))
 
 
-def _policy_head(params: tuple) -> tuple[str, jax.Array, jax.Array]:
-    """(name, kernel, bias) of the policy network's last layer: outputs 0..A are the means (loc), A..2A
-    the raw scales."""
-    layers = params[1]["params"]
-    last = max(layers, key=lambda name: int(name.rsplit("_", 1)[1]))
-    return last, jnp.asarray(layers[last]["kernel"]), jnp.asarray(layers[last]["bias"])
-
-
-def _with_policy_head(params: tuple, kernel: jax.Array, bias: jax.Array) -> tuple:
+def _with_policy_head(params: tuple, edit: Callable[[jax.Array, jax.Array, int], tuple]) -> tuple:
+    """(normalizer, policy, value) params with the policy network's last layer replaced by
+    `edit(kernel, bias, A)` -> (kernel, bias); its outputs 0..A are the means (loc), A..2A the raw scales."""
     normalizer, policy, value = params
-    last, _, _ = _policy_head(params)
-    return normalizer, {**policy, "params": {**policy["params"], last: {"kernel": kernel, "bias": bias}}}, value
+    layers = policy["params"]
+    last = max(layers, key=lambda name: int(name.rsplit("_", 1)[1]))
+    bias = jnp.asarray(layers[last]["bias"])
+    kernel, bias = edit(jnp.asarray(layers[last]["kernel"]), bias, bias.shape[0] // 2)
+    return normalizer, {**policy, "params": {**layers, last: {"kernel": kernel, "bias": bias}}}, value
 
 
 def with_exploration_std(params: tuple, std: float) -> tuple:
     """(normalizer, policy, value) params whose tanh-normal policy has pre-tanh std `std` in every state:
     the last layer's scale half (outputs A..2A) gets zero weights and the bias `raw_scale(std)`; the means
     (loc) and the value network are unchanged."""
-    _, kernel, bias = _policy_head(params)
-    size = bias.shape[0] // 2
-    return _with_policy_head(params, kernel.at[:, size:].set(0.0), bias.at[size:].set(raw_scale(std)))
+    return _with_policy_head(params, lambda kernel, bias, a: (kernel.at[:, a:].set(0.0),
+                                                              bias.at[a:].set(raw_scale(std))))
 
 
 def with_zero_mean(params: tuple) -> tuple:
     """(normalizer, policy, value) params whose policy's mean action is exactly 0 in every state (for the
     gait env: the untrained default gait): the last layer's mean half (outputs 0..A) gets zero weights and
     bias; the hidden layers, the scales and the value network are unchanged, so gradients still flow."""
-    _, kernel, bias = _policy_head(params)
-    size = bias.shape[0] // 2
-    return _with_policy_head(params, kernel.at[:, :size].set(0.0), bias.at[:size].set(0.0))
+    return _with_policy_head(params, lambda kernel, bias, a: (kernel.at[:, :a].set(0.0), bias.at[:a].set(0.0)))
