@@ -61,6 +61,8 @@ class RewardConfig:
       (the study's "descending" penalty, from position).
     acc_std: per m/s^2 of the step window's mean per-axis std of trunk acceleration, every step
       (the study's stability measure, from the accelerometer).
+    acc_std_per_m: the same std, per m/s^2 and per m of forward progress that step (0 for a step back), so
+      the total over the course does not fall with fewer, faster steps (off by default).
     fall_remaining: once, on failure (fall, non-finite physics or time limit), per m still to go to
       the finish line (the study: "when the robot failed, it obtained the distance ... to the finish").
     success: once, on crossing the finish line (the study's success signal).
@@ -70,6 +72,7 @@ class RewardConfig:
     lateral: float = 1.0
     descent: float = 20.0
     acc_std: float = 0.02
+    acc_std_per_m: float = 0.0
     fall_remaining: float = 40.0
     success: float = 10.0
 
@@ -367,7 +370,7 @@ class OP3Env(Env):
             "forward": rew.forward * progress,
             "lateral": -rew.lateral * jnp.abs(y),
             "descent": -rew.descent * jnp.maximum(cfg.walking_height - height, 0.0),
-            "acc_std": -rew.acc_std * jnp.mean(acc_std),
+            "acc_std": -(rew.acc_std + rew.acc_std_per_m * jnp.maximum(progress, 0.0)) * jnp.mean(acc_std),
             "fall_remaining": -rew.fall_remaining * jnp.maximum(self.terrain.finish_x - x, 0.0) * failed,
             "success_bonus": rew.success * success,
         }

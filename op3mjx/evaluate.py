@@ -262,7 +262,7 @@ def run_episode(policy: deploy.Policy, model: mujoco.MjModel, config: EnvConfig,
             "forward": rew.forward * progress,
             "lateral": -rew.lateral * abs(y),
             "descent": -rew.descent * max(config.walking_height - height, 0.0),
-            "acc_std": -rew.acc_std * float(np.mean(np.std(window, axis=0))),
+            "acc_std": -(rew.acc_std + rew.acc_std_per_m * max(progress, 0.0)) * float(np.mean(np.std(window, axis=0))),
             "fall_remaining": -rew.fall_remaining * max(terrain.finish_x - x, 0.0) * failed,
             "success_bonus": rew.success * success,
         }

@@ -1,5 +1,6 @@
 """The RL environment: shapes for every preprocessing and terrain, and behaviour of the episode."""
 
+import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -103,6 +104,24 @@ def test_trunk_past_the_finish_line_reports_success(flat_env, batched):
     nxt = step(state, jnp.zeros((N, 6)))
     assert (np.asarray(nxt.metrics["success"]) == 1).all() and (np.asarray(nxt.done) == 1).all()
     assert (np.asarray(nxt.metrics["success_bonus"]) > 0).all()
+
+
+def test_acc_std_per_metre_scales_the_penalty_with_forward_progress(flat_env, batched):
+    """acc_std_per_m adds w * max(progress, 0) * (window std) to the acc_std penalty; the motion is unchanged."""
+    reset, step = batched
+    per_m = make_env("flat", "raw", episode_steps=12,
+                     reward=dataclasses.replace(flat_env.config.reward, acc_std_per_m=10.0))
+    keys = jax.random.split(jax.random.PRNGKey(9), N)
+    base = step(reset(keys), jnp.zeros((N, 6)))
+    other = jax.jit(jax.vmap(per_m.step))(jax.jit(jax.vmap(per_m.reset))(keys), jnp.zeros((N, 6)))
+    np.testing.assert_allclose(np.asarray(other.pipeline_state.qpos), np.asarray(base.pipeline_state.qpos))
+    progress = np.asarray(base.metrics["distance"])
+    assert (progress > 0.01).all()
+    w = flat_env.config.reward.acc_std
+    np.testing.assert_allclose(np.asarray(other.metrics["acc_std"]),
+                               np.asarray(base.metrics["acc_std"]) * (w + 10.0 * progress) / w, rtol=1e-4)
+    np.testing.assert_allclose(np.asarray(other.reward - base.reward),
+                               np.asarray(other.metrics["acc_std"] - base.metrics["acc_std"]), rtol=1e-4, atol=1e-5)
 
 
 def test_nonfinite_physics_ends_only_that_env(batched):
