@@ -7,7 +7,8 @@ CLI::
         [--set learning_rate=1e-3 --set env.step_length=0.02 --set net.policy_hidden_layer_sizes=64,64] \\
         [--episode-steps 50] [--eval-episodes 64] [--checkpoint-every 10] [--num-evals 20] [--resume] \\
         [--randomize [--set env.randomization.kp_scale=0.8,1.2]] [--set env.scenario=vibrating] \\
-        [--time-budget 300] [--init-from runs/earlier_stage | --start-at-default-gait] [--init-std 0.1]
+        [--time-budget 300] [--init-std 0.1] \\
+        [--init-from runs/earlier_stage | --start-at-default-gait | --start-at-action 0.3,0,0,0,-0.3,-0.3]
 
     python -m op3mjx.train --algo trpo --list-keys      # every --set key with its type and default
 
@@ -155,9 +156,10 @@ class RunConfig:
       (`algos.base.with_exploration_std`), of the warm start or of a fresh init (whose std is otherwise softplus(0) ~ 0.69,
       enough to topple the open-loop gait); None keeps the one it has. Not for ppo_brax; a resumed run
       continues from its checkpoint (so it is not part of the run's identity).
-    init_zero_mean: the fresh policy starts at mean action 0 in every state, i.e. at the default gait
-      (`algos.base.with_zero_mean`), and learns adjustments from there (with init_std, a narrow exploration around it).
-      Not with init_from or ppo_brax; not part of the run's identity.
+    init_action: the fresh policy starts at this mean action in every state (one value in (-1, 1) per
+      `gait.POLICY_PARAM_NAMES`; all zeros is the default gait, `algos.base.with_constant_mean`) and learns
+      adjustments from there (with init_std, a narrow exploration around it), e.g. at a constant gait found
+      by search. Not with init_from or ppo_brax; not part of the run's identity.
     """
 
     algo: str
@@ -181,7 +183,7 @@ class RunConfig:
     time_budget_s: float | None = None  # stop training after this wall-clock (s, compile included); not ppo_brax
     init_from: str | None = None  # warm start from this finished run dir's params; not ppo_brax
     init_std: float | None = None  # the starting exploration std (pre-tanh); not ppo_brax
-    init_zero_mean: bool = False  # a fresh policy starts at the default gait (mean action 0); not ppo_brax
+    init_action: tuple[float, ...] | None = None  # a fresh policy's constant mean action (zeros: default gait)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -480,11 +482,15 @@ def validate(config: RunConfig) -> Plan:
             raise RunConfigError(f"--init-std needs one of our training loops ({', '.join(LOOP_ALGOS)}), not {algo}")
         if not isinstance(cfg.init_std, numbers.Real) or not MIN_STD < cfg.init_std < 100:
             raise RunConfigError(f"init_std (--init-std) must be a number in ({MIN_STD}, 100), got {cfg.init_std!r}")
-    if not isinstance(cfg.init_zero_mean, bool):
-        raise RunConfigError(f"init_zero_mean must be a bool, got {cfg.init_zero_mean!r}")
-    if cfg.init_zero_mean and (cfg.init_from is not None or algo not in LOOP_ALGOS):
-        raise RunConfigError("--start-at-default-gait starts a fresh policy of one of our training loops "
-                             f"({', '.join(LOOP_ALGOS)}); not with --init-from or ppo_brax")
+    if cfg.init_action is not None:
+        names = gait.POLICY_PARAM_NAMES
+        if (not isinstance(cfg.init_action, tuple) or len(cfg.init_action) != len(names)
+                or not all(isinstance(v, numbers.Real) and -1 < v < 1 for v in cfg.init_action)):
+            raise RunConfigError(f"init_action (--start-at-action) must be {len(names)} numbers in (-1, 1), one "
+                                 f"per {', '.join(names)}; got {cfg.init_action!r}")
+        if cfg.init_from is not None or algo not in LOOP_ALGOS:
+            raise RunConfigError("--start-at-default-gait / --start-at-action start a fresh policy of one of our "
+                                 f"training loops ({', '.join(LOOP_ALGOS)}); not with --init-from or ppo_brax")
 
     # algorithm hyperparameters
     config_cls = ALGORITHMS[algo].config_cls
@@ -729,8 +735,10 @@ def to_argv(config: RunConfig) -> list[str]:
         argv += ["--init-from", str(c.init_from)]
     if c.init_std is not None:
         argv += ["--init-std", repr(float(c.init_std))]
-    if c.init_zero_mean:
+    if c.init_action is not None and not any(c.init_action):
         argv.append("--start-at-default-gait")
+    elif c.init_action is not None:
+        argv += ["--start-at-action", ",".join(repr(float(v)) for v in c.init_action)]
     if c.resume:
         argv.append("--resume")
     return argv
@@ -1172,12 +1180,13 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
         kwargs.update(num_evals=cfg.num_evals, run_evals=cfg.train_eval_envs > 0,
                       num_eval_envs=max(cfg.train_eval_envs, 1), checkpoint_dir=str(out / CHECKPOINT_SUBDIR),
                       checkpoint_every=cfg.checkpoint_every, resume=True, max_to_keep=MAX_CHECKPOINTS,
-                      time_budget_s=cfg.time_budget_s, init_std=cfg.init_std, init_zero_mean=cfg.init_zero_mean)
+                      time_budget_s=cfg.time_budget_s, init_std=cfg.init_std, init_mean_action=cfg.init_action)
         if cfg.init_from is not None and not resuming:
             kwargs["init_params"] = load_run(cfg.init_from).params
-        if not resuming and (cfg.init_from is not None or cfg.init_std is not None or cfg.init_zero_mean):
+        if not resuming and (cfg.init_from is not None or cfg.init_std is not None or cfg.init_action is not None):
             _log(("a fresh policy" if cfg.init_from is None else f"warm start from {cfg.init_from}")
-                 + (" at the default gait (mean action 0)" if cfg.init_zero_mean else "")
+                 + ("" if cfg.init_action is None else " at the default gait (mean action 0)" if not any(cfg.init_action)
+                    else f" at the constant mean action {list(cfg.init_action)}")
                  + ("" if cfg.init_std is None else f", exploration std {cfg.init_std}"))
     else:
         if cfg.checkpoint_every is not None:
@@ -1268,6 +1277,14 @@ def _list_keys(algo: str, preprocess: str) -> str:
     return "\n".join(lines)
 
 
+def _action_values(text: str) -> tuple[float, ...]:
+    """--start-at-action's comma-separated numbers (range and count are checked with the rest of the config)."""
+    try:
+        return tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m op3mjx.train", formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -1306,9 +1323,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init-std", type=float, default=None, metavar="STD",
                    help="start exploring with this pre-tanh action std in every state, from a fresh init or "
                         "--init-from (default: the warm start's own, a fresh init's ~0.69); not for ppo_brax")
-    p.add_argument("--start-at-default-gait", action="store_true",
-                   help="a fresh policy starts at mean action 0 in every state (the default gait) and learns "
-                        "adjustments from there; not with --init-from or ppo_brax")
+    start = p.add_mutually_exclusive_group()
+    start.add_argument("--start-at-default-gait", action="store_true",
+                       help="a fresh policy starts at mean action 0 in every state (the default gait) and learns "
+                            "adjustments from there; not with --init-from or ppo_brax")
+    start.add_argument("--start-at-action", type=_action_values, default=None, metavar="A1,...,A6",
+                       help="like --start-at-default-gait, at this constant mean action (policy units in (-1, 1), "
+                            f"in the order {', '.join(gait.POLICY_PARAM_NAMES)}; e.g. a gait found by search)")
     p.add_argument("--randomize", action="store_true",
                    help="per-env domain randomisation (op3mjx.randomize; ranges: --set env.randomization.<field>)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -1336,7 +1357,8 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
                      checkpoint_every=args.checkpoint_every, num_evals=args.num_evals,
                      train_eval_envs=args.train_eval_envs, eval_seed=args.eval_seed, randomize=args.randomize,
                      time_budget_s=args.time_budget, init_from=args.init_from, init_std=args.init_std,
-                     init_zero_mean=args.start_at_default_gait)
+                     init_action=(0.0,) * len(gait.POLICY_PARAM_NAMES) if args.start_at_default_gait
+                     else args.start_at_action)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -291,8 +291,9 @@ def test_warm_start_continues_from_the_given_params():
 
 def test_init_std_sets_the_starting_exploration_std():
     """init_std: the fresh policy (and a warm start) explores with that pre-tanh std in every state, with the
-    fresh init's means; init_zero_mean: the fresh policy's mean action is 0 everywhere (the hidden layers
-    are the fresh init's). A std at or below brax's floor, and init_zero_mean with init_params, are refused."""
+    fresh init's means; init_mean_action: the fresh policy's mean action (after the tanh) is that constant
+    everywhere (the hidden layers are the fresh init's). A std at or below brax's floor, a constant outside
+    (-1, 1) or of the wrong size, and init_mean_action with init_params, are refused."""
     from brax.training.acme import running_statistics
     from op3mjx.algos.probe import PointMass, probe_network_factory
     cfg = ALGORITHMS["ppo"].config_cls(**probe.PROBE_HPARAMS["ppo"])
@@ -301,9 +302,12 @@ def test_init_std_sets_the_starting_exploration_std():
     _, narrow, _ = probe.train_probe("ppo", per_update, num_evals=1, learning_rate=1e-12, init_std=0.05)
     _, warm, _ = probe.train_probe("ppo", per_update, num_evals=1, learning_rate=1e-12, init_params=fresh,
                                    init_std=0.2)
-    _, zero, _ = probe.train_probe("ppo", per_update, num_evals=1, learning_rate=1e-12, init_zero_mean=True,
-                                   init_std=0.3)
     env = PointMass()
+    constant = np.linspace(-0.6, 0.45, env.action_size)
+    _, zero, _ = probe.train_probe("ppo", per_update, num_evals=1, learning_rate=1e-12,
+                                   init_mean_action=(0.0,) * env.action_size, init_std=0.3)
+    _, const, _ = probe.train_probe("ppo", per_update, num_evals=1, learning_rate=1e-12,
+                                    init_mean_action=constant)
     nets = probe_network_factory(env.observation_size, env.action_size, running_statistics.normalize)
     obs = jnp.asarray(np.random.default_rng(0).normal(size=(9, env.observation_size)) * 2, jnp.float32)
 
@@ -315,10 +319,16 @@ def test_init_std_sets_the_starting_exploration_std():
     assert np.mean(np.asarray(dist(fresh).scale)) > 0.3  # the default is about softplus(0) = 0.69
     np.testing.assert_allclose(np.asarray(dist(zero).loc), 0.0, atol=1e-6)
     np.testing.assert_allclose(np.asarray(dist(zero).scale), 0.3, rtol=1e-4)
+    mode = np.asarray(nets.parametric_action_distribution.mode(nets.policy_network.apply(fresh[0], const[1], obs)))
+    np.testing.assert_allclose(mode, np.broadcast_to(constant, mode.shape), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(dist(const).scale), np.asarray(dist(fresh).scale), rtol=1e-5)
     assert np.max(np.abs(np.asarray(dist(fresh).loc))) > 1e-2
     first = sorted(zero[1]["params"])[0]  # hidden layers untouched
     np.testing.assert_allclose(zero[1]["params"][first]["kernel"], fresh[1]["params"][first]["kernel"], atol=1e-6)
-    with pytest.raises(ValueError, match="init_zero_mean"):
-        probe.train_probe("ppo", per_update, init_zero_mean=True, init_params=fresh)
+    with pytest.raises(ValueError, match="init_mean_action"):
+        probe.train_probe("ppo", per_update, init_mean_action=constant, init_params=fresh)
+    for bad in (np.full(env.action_size, 1.0), np.zeros(env.action_size + 1)):
+        with pytest.raises(ValueError, match="constant mean action"):
+            probe.train_probe("ppo", per_update, init_mean_action=bad)
     with pytest.raises(ValueError, match="init_std"):
         probe.train_probe("ppo", per_update, init_std=0.001)

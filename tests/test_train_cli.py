@@ -503,17 +503,30 @@ def test_init_std_sets_the_warm_start_exploration_std(tiny_run, tmp_path, capsys
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     for extra, message in ((["--init-std", "0.1", "--algo", "ppo_brax"], r"--init-std needs one of our training loops"),
                            (["--init-from", tiny_run, "--init-std", "0"], r"must be a number in"),
-                           (["--init-from", tiny_run, "--start-at-default-gait"], r"not with --init-from")):
+                           (["--init-from", tiny_run, "--start-at-default-gait"], r"not with --init-from"),
+                           (["--start-at-action", "0.3,0,0,0,-0.3"], r"must be 6 numbers in \(-1, 1\)"),
+                           (["--start-at-action", "0.3,0,0,0,-0.3,1.0"], r"must be 6 numbers in \(-1, 1\)")):
         rc = train.main([str(x) for x in TINY + ["--out", tmp_path / "refused", *extra]])
         err = capsys.readouterr().err
         assert rc == 2 and re.search(message, err), err
+    for extra, message in ((["--start-at-action", "0.3,0,0,0,-0.3,x"], r"comma-separated numbers"),
+                           (["--start-at-action", "0,0,0,0,0,0", "--start-at-default-gait"], r"not allowed with")):
+        with pytest.raises(SystemExit) as exit_info:  # argparse's own errors
+            train.main([str(x) for x in TINY + ["--out", tmp_path / "refused", *extra]])
+        err = capsys.readouterr().err
+        assert exit_info.value.code == 2 and re.search(message, err), err
     args = train.build_parser().parse_args([str(x) for x in TINY + ["--out", tmp_path / "a", "--init-from", tiny_run,
                                                                     "--init-std", "0.1"]])
     argv = train.to_argv(train.config_from_args(args))
     assert argv[argv.index("--init-std") + 1] == "0.1"
     args = train.build_parser().parse_args([str(x) for x in TINY + ["--out", tmp_path / "b", "--start-at-default-gait"]])
     cfg = train.config_from_args(args)
-    assert cfg.init_zero_mean and "--start-at-default-gait" in train.to_argv(cfg)
+    assert cfg.init_action == (0.0,) * 6 and "--start-at-default-gait" in train.to_argv(cfg)
+    args = train.build_parser().parse_args([str(x) for x in TINY + ["--out", tmp_path / "c", "--start-at-action",
+                                                                    "0.3,0,0,0,-0.3,-0.3"]])
+    cfg = train.config_from_args(args)
+    assert cfg.init_action == (0.3, 0.0, 0.0, 0.0, -0.3, -0.3)
+    assert train.config_from_args(train.build_parser().parse_args(train.to_argv(cfg))) == cfg
 
 
 def test_default_gait_policy_is_the_policy_network_acting_exactly_zero():

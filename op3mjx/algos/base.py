@@ -26,7 +26,7 @@ parameters stay identical on all devices.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Dict, NamedTuple, Optional, Tuple
+from typing import Any, Callable, Dict, NamedTuple, Optional, Sequence, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -122,8 +122,17 @@ def with_exploration_std(params: tuple, std: float) -> tuple:
                                                               bias.at[a:].set(raw_scale(std))))
 
 
-def with_zero_mean(params: tuple) -> tuple:
-    """(normalizer, policy, value) params whose policy's mean action is exactly 0 in every state (for the
-    gait env: the untrained default gait): the last layer's mean half (outputs 0..A) gets zero weights and
-    bias; the hidden layers, the scales and the value network are unchanged, so gradients still flow."""
-    return _with_policy_head(params, lambda kernel, bias, a: (kernel.at[:, :a].set(0.0), bias.at[:a].set(0.0)))
+def with_constant_mean(params: tuple, action: Sequence[float]) -> tuple:
+    """(normalizer, policy, value) params whose policy's mean action (after the tanh) is exactly `action`
+    (A,), each in (-1, 1), in every state (for the gait env, zeros are the untrained default gait): the last
+    layer's mean half (outputs 0..A) gets zero weights and the bias arctanh(action); the hidden layers, the
+    scales and the value network are unchanged, so gradients still flow."""
+    action = np.asarray(action, np.float64)
+    if action.ndim != 1 or not np.all(np.abs(action) < 1):
+        raise ValueError(f"a constant mean action is a vector of values in (-1, 1), got {action.tolist()!r}")
+
+    def edit(kernel, bias, a):
+        if action.shape[0] != a:
+            raise ValueError(f"a constant mean action needs {a} values (the action size), got {action.shape[0]}")
+        return kernel.at[:, :a].set(0.0), bias.at[:a].set(jnp.asarray(np.arctanh(action), bias.dtype))
+    return _with_policy_head(params, edit)

@@ -53,7 +53,7 @@ import functools
 import logging
 import math
 import time
-from typing import Any, Callable, Dict, Optional, Tuple, Union
+from typing import Any, Callable, Dict, Optional, Sequence, Tuple, Union
 
 from brax import envs
 from brax.envs.base import State, Wrapper
@@ -321,7 +321,7 @@ def train(
     time_budget_s: Optional[float] = None,
     init_params: Optional[Tuple[Any, Any, Any]] = None,
     init_std: Optional[float] = None,
-    init_zero_mean: bool = False,
+    init_mean_action: Optional[Sequence[float]] = None,
     **hyperparams: Any,
 ):
     """Train ``algorithm`` on ``environment`` (see module docstring).
@@ -361,9 +361,10 @@ def train(
       init_std: pre-tanh exploration std the starting policy (fresh or
         ``init_params``) has in every state (``base.with_exploration_std``);
         None: the network's own.  A restored checkpoint takes precedence.
-      init_zero_mean: the fresh policy's mean action is exactly 0 in every
-        state (``base.with_zero_mean``; the gait env's default gait) and
-        learning starts from there; not with ``init_params``.
+      init_mean_action: (A,) values in (-1, 1): the fresh policy's mean
+        action is exactly this in every state (``base.with_constant_mean``;
+        zeros are the gait env's default gait) and learning starts from
+        there; not with ``init_params``.
 
     Returns:
       ``(make_policy, (normalizer_params, policy_params, value_params),
@@ -374,8 +375,8 @@ def train(
     t_begin = time.time()  # the time budget counts from here
     if time_budget_s is not None and not time_budget_s > 0:
         raise ValueError(f"time_budget_s must be > 0 seconds, got {time_budget_s}")
-    if init_zero_mean and init_params is not None:
-        raise ValueError("init_zero_mean starts a fresh policy at mean action 0; not with init_params")
+    if init_mean_action is not None and init_params is not None:
+        raise ValueError("init_mean_action starts a fresh policy at a constant mean action; not with init_params")
     if init_std is not None and not init_std > base.MIN_STD:
         raise ValueError(f"init_std must be > {base.MIN_STD}, got {init_std!r}")
     if isinstance(algorithm, str):
@@ -439,8 +440,8 @@ def train(
             update_step=jnp.zeros((), jnp.int32), key=key_train)
 
     ts_host = _host(init_train_state(key_policy, key_value, key_train))
-    if init_zero_mean:
-        init_params = base.with_zero_mean(_inference_params(ts_host))
+    if init_mean_action is not None:
+        init_params = base.with_constant_mean(_inference_params(ts_host), init_mean_action)
     if init_std is not None:
         init_params = base.with_exploration_std(
             _inference_params(ts_host) if init_params is None else init_params, init_std)
