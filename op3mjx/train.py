@@ -1184,10 +1184,10 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
         if cfg.init_from is not None and not resuming:
             kwargs["init_params"] = load_run(cfg.init_from).params
         if not resuming and (cfg.init_from is not None or cfg.init_std is not None or cfg.init_action is not None):
-            _log(("a fresh policy" if cfg.init_from is None else f"warm start from {cfg.init_from}")
-                 + ("" if cfg.init_action is None else " at the default gait (mean action 0)" if not any(cfg.init_action)
-                    else f" at the constant mean action {list(cfg.init_action)}")
-                 + ("" if cfg.init_std is None else f", exploration std {cfg.init_std}"))
+            start = "a fresh policy" if cfg.init_from is None else f"warm start from {cfg.init_from}"
+            if cfg.init_action is not None:
+                start += f" at the constant mean action {list(cfg.init_action)}"
+            _log(start + ("" if cfg.init_std is None else f", exploration std {cfg.init_std}"))
     else:
         if cfg.checkpoint_every is not None:
             _log("ppo_brax does not checkpoint (no exact resume): --checkpoint-every is ignored")
