@@ -44,8 +44,10 @@ from brax.envs.base import Env, State
 from mujoco import mjx
 from mujoco.mjx._src import support as mjx_support  # contact_force_dim: no public MJX equivalent
 
-from op3mjx import gait, preprocess, scenarios, scene
+from op3mjx import cpu_linalg, gait, preprocess, scenarios, scene
 from op3mjx.randomize import RandomizationConfig
+
+cpu_linalg.use_xla_linalg_on_cpu()  # before any MJX program compiles: jaxlib 0.10's batched LAPACK can hang
 
 ACC_SENSOR = "imu_acc"
 WINDOW = 128  # accelerometer samples per gait step
