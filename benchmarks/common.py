@@ -22,7 +22,7 @@ import numpy as np
 
 from op3mjx import cpu_linalg
 
-cpu_linalg.use_xla_linalg_on_cpu()  # before any MJX program compiles: jaxlib 0.10's batched LAPACK can hang
+cpu_linalg.use_chunked_lapack_on_cpu()  # before any MJX program compiles: jaxlib 0.10's batched LAPACK can hang
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 REFERENCE_DIRS = (
@@ -42,7 +42,7 @@ def device_info() -> dict[str, Any]:
         "jax": jax.__version__,
         "mujoco": mujoco.__version__,
         "python": platform.python_version(),
-        "cpu_linalg": "xla" if cpu_linalg.use_xla_linalg_on_cpu() else "lapack",
+        "cpu_linalg": "chunked_lapack" if cpu_linalg.use_chunked_lapack_on_cpu() else "lapack",
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
 

@@ -47,7 +47,7 @@ from mujoco.mjx._src import support as mjx_support  # contact_force_dim: no publ
 from op3mjx import cpu_linalg, gait, preprocess, scenarios, scene
 from op3mjx.randomize import RandomizationConfig
 
-cpu_linalg.use_xla_linalg_on_cpu()  # before any MJX program compiles: jaxlib 0.10's batched LAPACK can hang
+cpu_linalg.use_chunked_lapack_on_cpu()  # before any MJX program compiles: jaxlib 0.10's batched LAPACK can hang
 
 ACC_SENSOR = "imu_acc"
 WINDOW = 128  # accelerometer samples per gait step
