@@ -4,12 +4,14 @@ for jaxlib 0.10's kernels to run inline (a larger one can deadlock), with bitwis
 import math
 import re
 
+import os
+
 import jax
 import numpy as np
 import pytest
 
-import op3mjx.env  # noqa: F401  (applies the lowering on import)
 from op3mjx import cpu_linalg
+from op3mjx import env as env_lib  # applies the lowering on import
 
 
 @pytest.mark.parametrize("version, affected", [
@@ -17,6 +19,11 @@ from op3mjx import cpu_linalg
     ("0.11.2", False), ("0.10.2.dev20261201", True), ("1.0.0", False)])
 def test_only_the_jaxlib_releases_with_the_batched_fan_out_are_patched(version, affected):
     assert cpu_linalg.needs_patch(version) is affected
+
+
+def test_importing_the_env_applies_the_lowering_on_affected_jaxlibs():
+    expected = cpu_linalg.needs_patch() and os.environ.get("OP3MJX_CPU_LAPACK", "") != "1"
+    assert env_lib.cpu_linalg._state["applied"] is expected
 
 
 def test_chunks_stay_below_the_inline_cost():
