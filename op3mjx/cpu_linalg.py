@@ -24,8 +24,6 @@ import math
 import os
 
 import jax.numpy as jnp
-from jax._src.interpreters import mlir
-from jax._src.lax import linalg as lax_linalg
 
 AFFECTED_JAXLIB = ((0, 10, 0), (0, 11, 1))  # [first, end) of the jaxlib releases with the fan-out
 INLINE_COST = 200_000  # jaxlib 0.10's kernels run a batch inline while batch x cost per matrix is below this
@@ -59,6 +57,8 @@ def chunk_size(*shapes: tuple[int, ...]) -> int:
 
 def _chunked(prim, lapack_rule):
     """A CPU lowering rule for `prim`: `lapack_rule` on static slices of at most `chunk_size` matrices."""
+    from jax._src.interpreters import mlir
+
     def rule(ctx, *operands, **params):
         shapes = [a.shape for a in ctx.avals_in]
         batch_shape = shapes[0][:-2]
@@ -84,6 +84,9 @@ def use_chunked_lapack_on_cpu() -> bool:
         return True
     if os.environ.get("OP3MJX_CPU_LAPACK", "") == "1" or not needs_patch():
         return False
+    # private jax names, imported only for the jaxlib releases this was written against
+    from jax._src.interpreters import mlir
+    from jax._src.lax import linalg as lax_linalg
     mlir.register_lowering(lax_linalg.cholesky_p,
                            _chunked(lax_linalg.cholesky_p, lax_linalg._cholesky_cpu_lowering), platform="cpu")
     mlir.register_lowering(lax_linalg.triangular_solve_p,
