@@ -2,9 +2,8 @@
 for jaxlib 0.10's kernels to run inline (a larger one can deadlock), with bitwise the same results."""
 
 import math
-import re
-
 import os
+import re
 
 import jax
 import numpy as np

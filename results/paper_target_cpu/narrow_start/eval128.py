@@ -15,6 +15,8 @@ out = json.loads(path.read_text()) if path.exists() else {
     "rows": []}
 done = {r["policy"] for r in out["rows"]}
 runs = dict(a.split("=", 1) for a in sys.argv[1:])
+if not runs:
+    sys.exit(__doc__)
 env = env_lib.OP3Env(train.load_policy(next(iter(runs.values())))[1])
 
 def constant(a):
