@@ -124,9 +124,23 @@ def _summary(result) -> dict:
     return s
 
 
+def paired_acc_std_diff(policy, default) -> dict:
+    """Policy minus default gait of the per-episode trunk-acc std (mean of x, y, z; m/s^2) over the same
+    episodes (same seed: same terrain draws, vibrations and throws): {"mean", "ci95" (normal 95% half-width;
+    None below 2 episodes), "episodes" (those finite in both)}."""
+    d = np.asarray(policy.acc_std, np.float64).mean(-1) - np.asarray(default.acc_std, np.float64).mean(-1)
+    d = d[np.isfinite(d)]
+    ci = float(1.96 * d.std(ddof=1) / np.sqrt(d.size)) if d.size > 1 else None
+    return {"mean": float(d.mean()) if d.size else None, "ci95": ci, "episodes": int(d.size)}
+
+
+def _compare(policy, default) -> tuple[dict, dict, dict]:
+    return _summary(policy), _summary(default), paired_acc_std_diff(policy, default)
+
+
 def _mjx_case(subject: Subject, config, episodes: int, seed: int, steps: int | None,
-              systems: Sequence[Any] = (None,)) -> list[tuple[dict, dict]]:
-    """[(policy summary, default summary)] for each model in `systems` (None: the env's own), each episode in
+              systems: Sequence[Any] = (None,)) -> list[tuple[dict, dict, dict]]:
+    """[(policy summary, default summary, `paired_acc_std_diff`)] for each model in `systems` (None: the env's own), each episode in
     its own randomised model if `config.randomization` randomises the model."""
     from op3mjx import rollout, train
     from op3mjx.env import OP3Env
@@ -134,23 +148,22 @@ def _mjx_case(subject: Subject, config, episodes: int, seed: int, steps: int | N
     randomize = train.randomization_fn(env)
     out = []
     for sys in systems:
-        pair = tuple(_summary(rollout.evaluate(env, subject.act, episodes, seed, num_steps=steps, params=p, sys=sys,
-                                               randomization_fn=randomize))
-                     for p in (subject.params, subject.default_params))
-        out.append(pair)
+        out.append(_compare(*(rollout.evaluate(env, subject.act, episodes, seed, num_steps=steps, params=p, sys=sys,
+                                               randomization_fn=randomize)
+                               for p in (subject.params, subject.default_params))))
     return out
 
 
-def _mujoco_case(subject: Subject, config, episodes: int, seed: int, steps: int | None) -> tuple[dict, dict]:
-    """(policy summary, default summary) in native MuJoCo, in randomised robots if `config.randomization`."""
+def _mujoco_case(subject: Subject, config, episodes: int, seed: int, steps: int | None) -> tuple[dict, dict, dict]:
+    """(policy summary, default summary, `paired_acc_std_diff`) in native MuJoCo, in randomised robots if `config.randomization`."""
     from op3mjx import evaluate
     if subject.deploy_policy is None:
         raise ValueError("--backend mujoco needs an exported policy folder (python -m op3mjx.export RUN_DIR)")
     default = copy.copy(subject.deploy_policy)
     default.layers = _zero_last_layer(list(subject.deploy_policy.layers))
-    return tuple(_summary(evaluate.evaluate_mujoco(p, config.terrain, episodes, seed, steps, config=config,
-                                                   randomization=config.randomization))
-                 for p in (subject.deploy_policy, default))
+    return _compare(*(evaluate.evaluate_mujoco(p, config.terrain, episodes, seed, steps, config=config,
+                                               randomization=config.randomization)
+                      for p in (subject.deploy_policy, default)))
 
 
 RESUME_KEYS = ("format", "subject", "training_terrain", "backend", "episodes", "seed", "steps", "randomization")
@@ -227,10 +240,11 @@ def run(subject: Subject, scenario_names: Sequence[str], episodes: int = 128, se
             rows.append({"case": sc.name, "kind": "scenario", "description": sc.description,
                          "terrain": config.terrain, "skipped": "MJX only", "device": device_name})
             continue
-        pol, dft = (_mjx_case(subject, config, episodes, seed, steps)[0] if backend == "mjx"
-                    else _mujoco_case(subject, config, episodes, seed, steps))
+        pol, dft, diff = (_mjx_case(subject, config, episodes, seed, steps)[0] if backend == "mjx"
+                          else _mujoco_case(subject, config, episodes, seed, steps))
         rows.append({"case": sc.name, "kind": "scenario", "description": sc.description, "terrain": config.terrain,
-                     "policy": pol, "default": dft, "wall_s": round(time.time() - t0, 1), "device": device_name})
+                     "policy": pol, "default": dft, "acc_std_diff": diff, "wall_s": round(time.time() - t0, 1),
+                     "device": device_name})
         log(f"{sc.name}: policy success {pol['success_rate']:.2f} no-fall {pol['no_fall_rate']:.2f}; default "
             f"success {dft['success_rate']:.2f} no-fall {dft['no_fall_rate']:.2f} ({time.time() - t0:.0f} s)")
         finished_case()
@@ -245,10 +259,10 @@ def run(subject: Subject, scenario_names: Sequence[str], episodes: int = 128, se
         else:
             pairs = [_mujoco_case(subject, dataclasses.replace(config, terrain=t), episodes, seed, steps)
                      for t in terrains]
-        for t, (pol, dft) in zip(terrains, pairs):
+        for t, (pol, dft, diff) in zip(terrains, pairs):
             rows.append({"case": t.name, "kind": "heldout", "terrain": t.name,
                          "description": f"platform heights {', '.join(f'{h * 100:.2f}' for h in t.heights)} cm",
-                         "policy": pol, "default": dft, "device": device_name})
+                         "policy": pol, "default": dft, "acc_std_diff": diff, "device": device_name})
             log(f"{t.name}: policy success {pol['success_rate']:.2f}; default success {dft['success_rate']:.2f}")
         log(f"held-out terrains: {time.time() - t0:.0f} s")
     return report(True)
@@ -261,10 +275,22 @@ def _fmt(row: dict, who: str) -> list[str]:
             f"{s['acc_std_x']:.2f} / {s['acc_std_y']:.2f} / {s['acc_std_z']:.2f}"]
 
 
+def _diff_text(row: dict) -> str:
+    diff = row.get("acc_std_diff")  # absent in reports written before it was recorded
+    if not diff or diff["mean"] is None:
+        return "n/a"
+    return f"{diff['mean']:+.3f}" + ("" if diff["ci95"] is None else f" ± {diff['ci95']:.3f}")
+
+
 def _verdict(row: dict) -> str:
+    """Success and no-fall decide; where both are equal, the paired acc-std difference (if its 95% CI
+    excludes 0) says which one walks more smoothly."""
     p, d = row["policy"], row["default"]
     key = lambda s: (round(s["success_rate"], 6), round(s["no_fall_rate"], 6))  # noqa: E731
     if key(p) == key(d):
+        diff = row.get("acc_std_diff") or {}
+        if diff.get("ci95") is not None and abs(diff["mean"]) > diff["ci95"]:
+            return "same, policy smoother" if diff["mean"] < 0 else "same, default smoother"
         return "same"
     if p["success_rate"] >= d["success_rate"] and p["no_fall_rate"] >= d["no_fall_rate"]:
         return "policy better"
@@ -295,31 +321,33 @@ def markdown(report: dict, note: str = "") -> str:
               "Success: crossed the finish line. No-fall: no fall and finite physics (a timeout counts as no "
               "fall; turning scenarios are judged by it). Distance: along the course (m). acc std: trunk "
               "accelerometer std x / y / z over the episode (m/s^2). Default: the untrained default gait "
-              "(action 0).", ""]
+              "(action 0). Δ acc std: policy minus default of the per-episode acc std (mean of x, y, z) over the "
+              "same episodes, mean ± 95% CI; negative: the policy walks more smoothly.", ""]
     if report.get("randomization"):
         ranges = "; ".join(f"{k} {_range_text(v)}" for k, v in report["randomization"].items())
         lines += [f"Randomised robot: each episode in its own robot, terrain and IMU (`op3mjx.randomize`; the same "
                   f"draws for policy and default gait): {ranges}.", ""]
     header = ("| case | policy success | policy no-fall | policy dist (m) | policy acc std x/y/z | default success "
-              "| default no-fall | default dist (m) | default acc std x/y/z | verdict |")
+              "| default no-fall | default dist (m) | default acc std x/y/z | Δ acc std | verdict |")
     for kind, title in (("scenario", "Scenarios"), ("heldout", "Held-out terrains (unseen in training)")):
         rows = [r for r in report["rows"] if r["kind"] == kind]
         if not rows:
             continue
-        lines += [f"## {title}", "", header, "|" + "---|" * 10]
+        lines += [f"## {title}", "", header, "|" + "---|" * 11]
         for r in rows:
             if "skipped" in r:
-                lines.append(f"| {r['case']} | " + " | ".join(["n/a"] * 8) + f" | skipped ({r['skipped']}) |")
+                lines.append(f"| {r['case']} | " + " | ".join(["n/a"] * 9) + f" | skipped ({r['skipped']}) |")
                 continue
             lines.append(f"| {r['case']} | " + " | ".join(_fmt(r, "policy") + _fmt(r, "default")) +
-                         f" | {_verdict(r)} |")
+                         f" | {_diff_text(r)} | {_verdict(r)} |")
         lines += [""] + [f"- `{r['case']}`: {r['description']}" for r in rows] + [""]
     impulse = [r for r in report["rows"] if "policy" in r and "mean_ball_impulse" in r["policy"]]
     if impulse:
         lines += ["Ball impulse on the robot per episode (N s, mean): " + "; ".join(
             f"`{r['case']}` policy {r['policy']['mean_ball_impulse']:.3f}, default "
             f"{r['default']['mean_ball_impulse']:.3f}" for r in impulse) + ".", ""]
-    holds = [r["case"] for r in report["rows"] if "policy" in r and _verdict(r) in ("same", "default as good or better")]
+    holds = [r["case"] for r in report["rows"]
+             if "policy" in r and (_verdict(r).startswith("same") or _verdict(r) == "default as good or better")]
     if holds:
         lines += [f"The default gait survives as well as the trained policy (success and no-fall at least as "
                   f"high) in: {', '.join(f'`{c}`' for c in holds)}.", ""]

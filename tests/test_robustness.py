@@ -4,6 +4,7 @@ of 2 gait steps) and its input errors."""
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from experiments import robustness as cli
@@ -44,6 +45,10 @@ def test_report_for_the_committed_policy(tmp_path, capsys, monkeypatch):
         for who in ("policy", "default"):
             assert row[who]["episodes"] == 2 and 0.0 <= row[who]["no_fall_rate"] <= 1.0
     assert cases["turn_left"]["default"]["mean_distance_m"] != cases["turn_left"]["policy"]["mean_distance_m"]
+    for row in cases.values():  # the paired difference over the same episodes is the difference of the means
+        diff = row["acc_std_diff"]
+        assert diff["episodes"] == 2 and diff["ci95"] >= 0.0
+        assert diff["mean"] == pytest.approx(row["policy"]["acc_std_avg"] - row["default"]["acc_std_avg"], abs=1e-6)
     md = (out / "report.md").read_text()
     assert "| turn_left |" in md and "Held-out terrains" in md and report["device"] in md
     assert (out / "scenarios.png").stat().st_size > 1000 and (out / "heldout.png").stat().st_size > 1000
@@ -67,7 +72,8 @@ def test_report_for_the_committed_policy(tmp_path, capsys, monkeypatch):
 
     def fake_case(subject, config, episodes, seed, steps, systems=(None,)):
         evaluated.append((config.scenario, len(systems)))
-        return [(cases["paper_x4_perm1_x0.5"]["policy"], cases["paper_x4_perm1_x0.5"]["default"])] * len(systems)
+        kept = cases["paper_x4_perm1_x0.5"]
+        return [(kept["policy"], kept["default"], kept["acc_std_diff"])] * len(systems)
 
     monkeypatch.setattr(robustness, "_mjx_case", fake_case)
     assert cli.main(args + ["--resume"]) == 0
@@ -80,6 +86,27 @@ def test_report_for_the_committed_policy(tmp_path, capsys, monkeypatch):
     (out / "report.json").write_text("[1, 2]")
     assert cli.main(args + ["--resume"]) == 2 and "not a robustness report" in capsys.readouterr().err
     assert cli.main(args + ["--overwrite"]) == 0 and len(evaluated) == 3  # replaced: both cases again
+
+
+def test_paired_acc_std_diff_and_the_verdict_it_gives():
+    from types import SimpleNamespace
+    rng = np.random.default_rng(0)
+    default = SimpleNamespace(acc_std=rng.uniform(1.5, 2.0, (64, 3)))
+    smoother = SimpleNamespace(acc_std=default.acc_std - 0.1 + rng.normal(0, 0.01, (64, 3)))
+    diff = robustness.paired_acc_std_diff(smoother, default)
+    assert diff["episodes"] == 64 and diff["mean"] == pytest.approx(-0.1, abs=0.01) and 0 < diff["ci95"] < 0.01
+    nan = SimpleNamespace(acc_std=np.where(np.arange(64)[:, None] < 4, np.nan, smoother.acc_std))
+    assert robustness.paired_acc_std_diff(nan, default)["episodes"] == 60  # non-finite episodes left out
+    assert robustness.paired_acc_std_diff(SimpleNamespace(acc_std=default.acc_std[:1]),
+                                          SimpleNamespace(acc_std=default.acc_std[:1]))["ci95"] is None
+
+    same = {"success_rate": 1.0, "no_fall_rate": 1.0}
+    row = lambda diff, pol=same: {"policy": pol, "default": same, "acc_std_diff": diff}  # noqa: E731
+    assert robustness._verdict(row(diff)) == "same, policy smoother"
+    assert robustness._verdict(row({"mean": 0.2, "ci95": 0.05, "episodes": 8})) == "same, default smoother"
+    assert robustness._verdict(row({"mean": -0.02, "ci95": 0.05, "episodes": 8})) == "same"  # CI holds 0
+    assert robustness._verdict(row(None)) == "same"  # a report written before the difference was recorded
+    assert robustness._verdict(row(diff, {"success_rate": 0.5, "no_fall_rate": 1.0})) == "default as good or better"
 
 
 def test_bad_input_exits_2(tmp_path, capsys):
