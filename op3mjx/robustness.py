@@ -356,7 +356,8 @@ def markdown(report: dict, note: str = "") -> str:
 
 
 def plot(report: dict, out_dir: Path) -> list[str]:
-    """Bar charts (success, no-fall, distance) per case, policy vs default; returns the PNG names."""
+    """Bar charts (success, no-fall, distance, trunk-acc std) per case, policy vs default; returns the PNG
+    names."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -367,14 +368,15 @@ def plot(report: dict, out_dir: Path) -> list[str]:
         if not rows:
             continue
         x = np.arange(len(rows))
-        fig, axes = plt.subplots(3, 1, figsize=(max(6.0, 0.9 * len(rows) + 2), 9), sharex=True)
+        fig, axes = plt.subplots(4, 1, figsize=(max(6.0, 0.9 * len(rows) + 2), 11.5), sharex=True)
         for ax, (key, label) in zip(axes, (("success_rate", "success rate"), ("no_fall_rate", "no-fall rate"),
-                                           ("mean_distance_m", "distance (m)"))):
+                                           ("mean_distance_m", "distance (m)"),
+                                           ("acc_std_avg", "trunk acc std,\nmean of x/y/z (m/s$^2$)"))):
             for k, (who, colour) in enumerate((("policy", "tab:blue"), ("default", "tab:gray"))):
                 ax.bar(x + (k - 0.5) * 0.38, [r[who][key] for r in rows], 0.38, color=colour,
                        label="trained policy" if who == "policy" else "default gait (action 0)")
             ax.set_ylabel(label)
-            if key != "mean_distance_m":
+            if key.endswith("_rate"):
                 ax.set_ylim(0, 1.05)
             ax.grid(axis="y", alpha=0.3)
         axes[0].legend(loc="upper right", fontsize=8)
