@@ -140,8 +140,8 @@ def _compare(policy, default) -> tuple[dict, dict, dict]:
 
 def _mjx_case(subject: Subject, config, episodes: int, seed: int, steps: int | None,
               systems: Sequence[Any] = (None,)) -> list[tuple[dict, dict, dict]]:
-    """[(policy summary, default summary, `paired_acc_std_diff`)] for each model in `systems` (None: the env's own), each episode in
-    its own randomised model if `config.randomization` randomises the model."""
+    """[(policy summary, default summary, `paired_acc_std_diff`)] for each model in `systems` (None: the env's
+    own), each episode in its own randomised model if `config.randomization` randomises the model."""
     from op3mjx import rollout, train
     from op3mjx.env import OP3Env
     env = OP3Env(config)
@@ -155,7 +155,8 @@ def _mjx_case(subject: Subject, config, episodes: int, seed: int, steps: int | N
 
 
 def _mujoco_case(subject: Subject, config, episodes: int, seed: int, steps: int | None) -> tuple[dict, dict, dict]:
-    """(policy summary, default summary, `paired_acc_std_diff`) in native MuJoCo, in randomised robots if `config.randomization`."""
+    """(policy summary, default summary, `paired_acc_std_diff`) in native MuJoCo, in randomised robots if
+    `config.randomization`."""
     from op3mjx import evaluate
     if subject.deploy_policy is None:
         raise ValueError("--backend mujoco needs an exported policy folder (python -m op3mjx.export RUN_DIR)")
