@@ -347,8 +347,7 @@ def markdown(report: dict, note: str = "") -> str:
         lines += ["Ball impulse on the robot per episode (N s, mean): " + "; ".join(
             f"`{r['case']}` policy {r['policy']['mean_ball_impulse']:.3f}, default "
             f"{r['default']['mean_ball_impulse']:.3f}" for r in impulse) + ".", ""]
-    holds = [r["case"] for r in report["rows"]
-             if "policy" in r and (_verdict(r).startswith("same") or _verdict(r) == "default as good or better")]
+    holds = [r["case"] for r in report["rows"] if "policy" in r and _verdict(r).startswith(("same", "default"))]
     if holds:
         lines += [f"The default gait survives as well as the trained policy (success and no-fall at least as "
                   f"high) in: {', '.join(f'`{c}`' for c in holds)}.", ""]
