@@ -155,3 +155,77 @@ def _truncation_targets(nets, params, norm, data):
         values=tm(v(data.observation)), bootstrap_value=v(data.next_observation[:, -1]),
         lambda_=0.95, discount=0.99)
     return trunc, term, new_trunc, ours_vs, brax_vs, plain_vs
+
+
+def _policy_moments(nets, norm, policy, obs):
+    d = nets.parametric_action_distribution.create_dist(nets.policy_network.apply(norm, policy, obs))
+    return np.asarray(d.loc, np.float64), np.asarray(d.scale, np.float64)
+
+
+def test_anchor_kl_is_the_exact_gaussian_kl_with_each_policys_own_normaliser():
+    nets, params, norm, data = _setup()
+    obs = data.observation
+    moved = jax.tree_util.tree_map(lambda x: x + 0.3, params.policy)
+    fresh_norm = running_statistics.init_state(specs.Array((OBS,), jnp.float32))
+    kl = float(jax.jit(functools.partial(ppo.anchor_kl, nets))(moved, norm, params.policy, fresh_norm, obs))
+    loc_p, sc_p = _policy_moments(nets, fresh_norm, params.policy, obs)  # anchor, its own normaliser
+    loc_q, sc_q = _policy_moments(nets, norm, moved, obs)
+    want = np.mean(np.sum(np.log(sc_q / sc_p) + (sc_p ** 2 + (loc_p - loc_q) ** 2) / (2 * sc_q ** 2) - 0.5, -1))
+    np.testing.assert_allclose(kl, want, rtol=1e-4)
+    assert kl > 1e-3
+    same = float(ppo.anchor_kl(nets, params.policy, norm, params.policy, norm, obs))
+    assert abs(same) < 1e-6
+
+
+def test_anchor_off_by_default_keeps_adams_state_and_rejects_bad_costs():
+    nets, params, norm, _ = _setup()
+    assert ppo.PPOConfig().anchor_kl_cost == 0.0
+    plain = ppo.init_opt_state(ppo.PPOConfig(), params, norm)
+    assert not isinstance(plain, ppo.AnchoredOptState)
+    anchored = ppo.init_opt_state(ppo.PPOConfig(anchor_kl_cost=1.0), params, norm)
+    assert isinstance(anchored, ppo.AnchoredOptState)
+    _assert_trees_close(anchored.anchor_policy, params.policy)
+    try:
+        ppo.init_opt_state(ppo.PPOConfig(anchor_kl_cost=1.0), params)
+    except ValueError as err:
+        assert "normalizer" in str(err)
+    else:
+        raise AssertionError("an anchor without its normaliser must be refused")
+    try:
+        ppo.validate(ppo.PPOConfig(anchor_kl_cost=-1.0), 8, 5)
+    except ValueError as err:
+        assert "anchor_kl_cost" in str(err)
+    else:
+        raise AssertionError("a negative anchor cost must be refused")
+
+
+def test_anchor_term_keeps_updates_near_the_start_policy():
+    """At the anchor the KL's gradient is zero, so the first step equals plain PPO's; over many updates a
+    strong anchor keeps the policy much closer to where it started than plain PPO does."""
+    nets, params, norm, data = _setup()
+    big_lr = dict(learning_rate=3e-2, max_grad_norm=None, num_minibatches=2, num_updates_per_batch=2)
+    key = jax.random.PRNGKey(3)
+
+    def step(cfg):
+        opt = ppo.make_optimizer(cfg)
+        return jax.jit(lambda p, s, k: ppo.minibatch_step(cfg, nets, opt, p, s, norm, data, k))
+
+    cfg_plain, cfg_anchor = ppo.PPOConfig(**big_lr), ppo.PPOConfig(anchor_kl_cost=1.0, **big_lr)
+    p1, _, _ = step(cfg_plain)(params, ppo.init_opt_state(cfg_plain, params, norm), key)
+    p2, s2, m2 = step(cfg_anchor)(params, ppo.init_opt_state(cfg_anchor, params, norm), key)
+    _assert_trees_close(p1, p2)
+    assert abs(float(m2["anchor_kl"])) < 1e-6 and isinstance(s2, ppo.AnchoredOptState)
+
+    def drift(cfg):
+        upd = jax.jit(lambda p, s, k: ppo.update(cfg, nets, p, s, norm, data, k))
+        p, s = params, ppo.init_opt_state(cfg, params, norm)
+        for i in range(15):
+            p, s, metrics = upd(p, s, jax.random.PRNGKey(100 + i))
+        _assert_trees_close(getattr(s, "anchor_policy", params.policy), params.policy)  # anchor frozen
+        return float(ppo.anchor_kl(nets, p.policy, norm, params.policy, norm, data.observation)), metrics
+
+    kl_plain, _ = drift(cfg_plain)
+    kl_anchor, metrics = drift(ppo.PPOConfig(anchor_kl_cost=10.0, **big_lr))
+    assert kl_plain > 0.05, kl_plain
+    assert kl_anchor < 0.3 * kl_plain, (kl_anchor, kl_plain)
+    assert "anchor_kl" in metrics and np.isfinite(float(metrics["total_loss"]))

@@ -28,6 +28,7 @@ import pytest
 
 from op3mjx import env as env_lib
 from op3mjx import run_io, train
+from op3mjx.algos import checkpoint
 from op3mjx.algos.base import with_exploration_std
 
 REPO = Path(__file__).resolve().parent.parent
@@ -483,6 +484,26 @@ def test_init_from_warm_starts_and_refuses_params_that_do_not_fit(tiny_run, tmp_
     refused(["--init-from", tiny_run, "--set", "net.policy_hidden_layer_sizes=8"], r"network .* there")
     refused(["--init-from", tmp_path / "nowhere"], r"policy.json not found")
     refused(["--init-from", tiny_run, "--algo", "ppo_brax"], r"--init-from needs one of our training loops")
+
+
+def test_anchor_kl_cost_keeps_the_warm_start_in_the_checkpoint_and_logs_its_kl(tiny_run, tmp_path):
+    """--set anchor_kl_cost=1 from a warm start: the frozen start policy and its normaliser are checkpointed with
+    the optimiser state, and TensorBoard logs a small, positive KL to it after the first update."""
+    out = tmp_path / "anchored"
+    proc = _cli(TINY + ["--out", out, "--no-progress", "--init-from", tiny_run, "--set", "anchor_kl_cost=1",
+                        "--time-budget", "0.001"])
+    assert proc.returncode == 0, proc.stdout[-5000:]
+    ckpt = checkpoint.Checkpointer(str(out / "checkpoints"))
+    try:
+        leaves = {path: shape for path, shape, _ in ckpt.read_meta(ckpt.latest_step())["leaves"]}
+    finally:
+        ckpt.close()
+    anchor = {p.split("anchor_policy", 1)[1]: s for p, s in leaves.items() if ".anchor_policy" in p}
+    policy = {p.split("params.policy", 1)[1]: s for p, s in leaves.items() if "train_state'].params.policy" in p}
+    assert anchor and anchor == policy  # one frozen copy of the policy network
+    assert any(".anchor_normalizer.mean" in p for p in leaves)
+    kl = [v for _, v in _tb_scalars(out / "tb")["training/anchor_kl"]]
+    assert len(kl) == 1 and 0.0 < kl[0] < 0.5, kl
 
 
 def test_init_std_sets_the_warm_start_exploration_std(tiny_run, tmp_path, capsys):

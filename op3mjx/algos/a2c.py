@@ -59,7 +59,7 @@ def make_optimizer(config: A2CConfig) -> optax.GradientTransformation:
     return opt
 
 
-def init_opt_state(config: A2CConfig, params):
+def init_opt_state(config: A2CConfig, params, normalizer_params=None):
     return make_optimizer(config).init(params)
 
 

@@ -45,7 +45,8 @@ class Algorithm(NamedTuple):
         checkpoints and checked on resume.
       config_cls: frozen dataclass of hyperparameters (paper defaults); must
         have ``unroll_length``, ``discounting`` and ``reward_scaling`` fields.
-      init_opt_state: ``(config, params: PPONetworkParams) -> opt_state``.
+      init_opt_state: ``(config, params: PPONetworkParams, normalizer_params)
+        -> opt_state``; the params are those training starts from.
       update: ``(config, networks, params, opt_state, normalizer_params,
         data, key, axis_name) -> (params, opt_state, metrics)``.
       validate: ``(config, envs_per_device, unroll_length) -> None``; raises
@@ -54,7 +55,7 @@ class Algorithm(NamedTuple):
 
     name: str
     config_cls: type
-    init_opt_state: Callable[[Any, Any], Any]
+    init_opt_state: Callable[[Any, Any, Any], Any]
     update: Callable[..., Tuple[Any, Any, Metrics]]
     validate: Callable[[Any, int, int], None]
 

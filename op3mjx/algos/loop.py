@@ -434,9 +434,10 @@ def train(
         params = ppo_losses.PPONetworkParams(
             policy=networks.policy_network.init(key_policy),
             value=networks.value_network.init(key_value))
+        normalizer_params = running_statistics.init_state(obs_spec)
         return TrainState(
-            params=params, opt_state=algorithm.init_opt_state(config, params),
-            normalizer_params=running_statistics.init_state(obs_spec),
+            params=params, opt_state=algorithm.init_opt_state(config, params, normalizer_params),
+            normalizer_params=normalizer_params,
             update_step=jnp.zeros((), jnp.int32), key=key_train)
 
     ts_host = _host(init_train_state(key_policy, key_value, key_train))
@@ -511,7 +512,7 @@ def _warm_start(algorithm, config, ts: TrainState, init_params) -> TrainState:
         lambda g, w: np.asarray(g, dtype=np.asarray(w).dtype), init_params, new)
     params = ppo_losses.PPONetworkParams(policy=policy, value=value)
     return ts.replace(params=params, normalizer_params=normalizer,
-                      opt_state=_host(algorithm.init_opt_state(config, params)))
+                      opt_state=_host(algorithm.init_opt_state(config, params, normalizer)))
 
 
 def _merge_envs(env_dev):

@@ -25,13 +25,21 @@ target, like any bootstrap).  Since ``discount = 0`` there, brax's loss
 then sees a terminal step with target ``r + gamma V(s')``, which is exactly
 the truncation-bootstrapped TD target.  With ``False`` the loss is brax's
 verbatim.
+
+Optional, beyond the paper (off by default): ``anchor_kl_cost > 0`` adds
+``anchor_kl_cost * mean KL(anchor || policy)`` of the pre-tanh Gaussians to
+every minibatch loss, where the anchor is the policy the run started from
+(a warm start such as a behaviour clone), frozen with its own observation
+normaliser in the optimiser state (``AnchoredOptState``, so it is
+checkpointed and survives ``--resume``).  It keeps fine-tuning near the
+start, against the drift that undid the clone in randomised robots.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, Optional, Tuple
+from typing import Any, NamedTuple, Optional, Tuple
 
 from brax.training import types
 from brax.training.agents.ppo import losses as ppo_losses
@@ -39,7 +47,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from op3mjx.algos import base
+from op3mjx.algos import base, trpo
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,6 +66,14 @@ class PPOConfig:
     reward_scaling: float = 1.0
     unroll_length: int = 20  # env steps per env per update
     bootstrap_on_truncation: bool = True
+    anchor_kl_cost: float = 0.0  # weight of KL(start policy || policy); 0 = off (paper)
+
+
+class AnchoredOptState(NamedTuple):
+    """Adam's state plus the frozen start policy that ``anchor_kl_cost`` pulls towards."""
+    adam: Any
+    anchor_normalizer: Any
+    anchor_policy: Any
 
 
 def make_optimizer(config: PPOConfig) -> optax.GradientTransformation:
@@ -68,8 +84,29 @@ def make_optimizer(config: PPOConfig) -> optax.GradientTransformation:
     return opt
 
 
-def init_opt_state(config: PPOConfig, params: ppo_losses.PPONetworkParams):
-    return make_optimizer(config).init(params)
+def init_opt_state(config: PPOConfig, params: ppo_losses.PPONetworkParams,
+                   normalizer_params: Any = None):
+    """Adam's state; with ``anchor_kl_cost > 0`` an ``AnchoredOptState`` whose anchor is
+    (``normalizer_params``, ``params.policy``), the policy training starts from."""
+    adam = make_optimizer(config).init(params)
+    if not config.anchor_kl_cost:
+        return adam
+    if normalizer_params is None:
+        raise ValueError("anchor_kl_cost > 0 needs the start policy's normalizer_params")
+    return AnchoredOptState(adam=adam, anchor_normalizer=normalizer_params,
+                            anchor_policy=params.policy)
+
+
+def anchor_kl(networks, policy_params, normalizer_params, anchor_policy,
+              anchor_normalizer, observation: jax.Array) -> jax.Array:
+    """Mean exact KL(anchor || policy) of the pre-tanh Gaussians over ``observation`` [..., obs]
+    (each policy with its own normaliser; the anchor is not differentiated)."""
+    dist = networks.parametric_action_distribution
+    ref = dist.create_dist(jax.lax.stop_gradient(networks.policy_network.apply(
+        anchor_normalizer, anchor_policy, observation)))
+    cur = dist.create_dist(networks.policy_network.apply(
+        normalizer_params, policy_params, observation))
+    return jnp.mean(trpo.gaussian_kl(ref.loc, ref.scale, cur.loc, cur.scale))
 
 
 def loss_fn(config: PPOConfig, networks) -> Any:
@@ -105,13 +142,27 @@ def bootstrap_truncation(config: PPOConfig, networks, value_params,
 def minibatch_step(config: PPOConfig, networks, optimizer, params, opt_state,
                    normalizer_params, minibatch: types.Transition,
                    key_loss: jax.Array, axis_name: Optional[str] = None):
-    """One Adam step on brax's PPO loss for one ``[b, T]`` minibatch."""
-    (_, metrics), grads = jax.value_and_grad(loss_fn(config, networks),
-                                             has_aux=True)(
-        params, normalizer_params, minibatch, key_loss)
+    """One Adam step on brax's PPO loss (plus the anchor term, if on) for one ``[b, T]`` minibatch."""
+    ppo_loss = loss_fn(config, networks)
+    anchored = isinstance(opt_state, AnchoredOptState)
+
+    def total(p):
+        loss, metrics = ppo_loss(p, normalizer_params, minibatch, key_loss)
+        if anchored:
+            kl = anchor_kl(networks, p.policy, normalizer_params, opt_state.anchor_policy,
+                           opt_state.anchor_normalizer, minibatch.observation)
+            loss = loss + config.anchor_kl_cost * kl
+            metrics = dict(metrics, anchor_kl=kl, total_loss=loss)
+        return loss, metrics
+
+    (_, metrics), grads = jax.value_and_grad(total, has_aux=True)(params)
     if axis_name is not None:
         grads = jax.lax.pmean(grads, axis_name=axis_name)
-    updates, opt_state = optimizer.update(grads, opt_state)
+    if anchored:
+        updates, adam = optimizer.update(grads, opt_state.adam)
+        opt_state = opt_state._replace(adam=adam)
+    else:
+        updates, opt_state = optimizer.update(grads, opt_state)
     params = optax.apply_updates(params, updates)
     return params, opt_state, metrics
 
@@ -164,7 +215,8 @@ def validate(config: PPOConfig, envs_per_device: int, unroll_length: int):
     base.check_unit_interval(discounting=config.discounting,
                              gae_lambda=config.gae_lambda)
     base.check_nonnegative(entropy_cost=config.entropy_cost,
-                           vf_loss_coefficient=config.vf_loss_coefficient)
+                           vf_loss_coefficient=config.vf_loss_coefficient,
+                           anchor_kl_cost=config.anchor_kl_cost)
     if config.max_grad_norm is not None:
         base.check_positive(max_grad_norm=config.max_grad_norm)
     if envs_per_device % config.num_minibatches:

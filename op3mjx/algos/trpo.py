@@ -312,7 +312,7 @@ def make_value_optimizer(config: TRPOConfig) -> optax.GradientTransformation:
     return opt
 
 
-def init_opt_state(config: TRPOConfig, params):
+def init_opt_state(config: TRPOConfig, params, normalizer_params=None):
     """Only the critic has optimiser state (the policy step is stateless)."""
     return make_value_optimizer(config).init(params.value)
 
