@@ -3,6 +3,7 @@
 import functools
 
 import numpy as np
+import pytest
 import jax
 import jax.numpy as jnp
 import optax
@@ -185,18 +186,10 @@ def test_anchor_off_by_default_keeps_adams_state_and_rejects_bad_costs():
     anchored = ppo.init_opt_state(ppo.PPOConfig(anchor_kl_cost=1.0), params, norm)
     assert isinstance(anchored, ppo.AnchoredOptState)
     _assert_trees_close(anchored.anchor_policy, params.policy)
-    try:
+    with pytest.raises(ValueError, match="normalizer"):
         ppo.init_opt_state(ppo.PPOConfig(anchor_kl_cost=1.0), params)
-    except ValueError as err:
-        assert "normalizer" in str(err)
-    else:
-        raise AssertionError("an anchor without its normaliser must be refused")
-    try:
+    with pytest.raises(ValueError, match="anchor_kl_cost"):
         ppo.validate(ppo.PPOConfig(anchor_kl_cost=-1.0), 8, 5)
-    except ValueError as err:
-        assert "anchor_kl_cost" in str(err)
-    else:
-        raise AssertionError("a negative anchor cost must be refused")
 
 
 def test_anchor_term_keeps_updates_near_the_start_policy():
@@ -221,11 +214,11 @@ def test_anchor_term_keeps_updates_near_the_start_policy():
         p, s = params, ppo.init_opt_state(cfg, params, norm)
         for i in range(15):
             p, s, metrics = upd(p, s, jax.random.PRNGKey(100 + i))
-        _assert_trees_close(getattr(s, "anchor_policy", params.policy), params.policy)  # anchor frozen
-        return float(ppo.anchor_kl(nets, p.policy, norm, params.policy, norm, data.observation)), metrics
+        return float(ppo.anchor_kl(nets, p.policy, norm, params.policy, norm, data.observation)), s, metrics
 
-    kl_plain, _ = drift(cfg_plain)
-    kl_anchor, metrics = drift(ppo.PPOConfig(anchor_kl_cost=10.0, **big_lr))
+    kl_plain, _, _ = drift(cfg_plain)
+    kl_anchor, state, metrics = drift(ppo.PPOConfig(anchor_kl_cost=10.0, **big_lr))
+    _assert_trees_close(state.anchor_policy, params.policy)  # the anchor stays frozen while the policy moves
     assert kl_plain > 0.05, kl_plain
     assert kl_anchor < 0.3 * kl_plain, (kl_anchor, kl_plain)
     assert "anchor_kl" in metrics and np.isfinite(float(metrics["total_loss"]))
