@@ -412,6 +412,16 @@ def test_evaluate_cli_json(zero_policy_dir, capsys):
     assert "does not exist" in capsys.readouterr().err
 
 
+def test_evaluate_cli_stdout_is_only_json(zero_policy_dir):
+    # In a fresh process, as a user pipes it: mujoco.mjx's "Failed to import warp" prints must not reach stdout.
+    proc = subprocess.run([sys.executable, "-m", "op3mjx.evaluate", str(zero_policy_dir), "--backend", "mujoco",
+                           "--terrain", "flat", "--episodes", "1", "--steps", "1", "--json"], capture_output=True,
+                          text=True, cwd=REPO, env=_subprocess_env(), timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = json.loads(proc.stdout)
+    assert out["episodes"] == 1 and out["per_episode"]["length_steps"] == [1]
+
+
 _GL_CHECK = """
 import op3mjx, mujoco  # op3mjx first: it picks the offscreen GL backend (EGL) before mujoco loads
 model = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='1'/></worldbody></mujoco>")
