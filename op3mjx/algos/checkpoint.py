@@ -37,10 +37,11 @@ import orbax.checkpoint as ocp
 
 FORMAT = "op3mjx.algos.checkpoint/1"
 
-# Meta fields that must match exactly on resume.
+# Meta fields that must match exactly on resume (the seed too: the randomised env models and the
+# evaluation are rebuilt from it, not restored; the device count sets how envs and keys are split).
 STRICT_META = ("format", "algorithm", "observation_size", "action_size",
-               "num_envs", "unroll_length", "episode_length", "action_repeat",
-               "normalize_observations")
+               "num_envs", "num_devices", "unroll_length", "episode_length",
+               "action_repeat", "normalize_observations", "seed")
 
 
 class CheckpointError(RuntimeError):
