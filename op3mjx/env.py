@@ -277,7 +277,7 @@ class OP3Env(Env):
         return data, window, jnp.sum(force) * self.dt
 
     def _sensed(self, window: jax.Array, info: dict, key: jax.Array) -> jax.Array:
-        """The accelerometer window as observed: with IMU noise (per sample) and bias (info, per episode)."""
+        """The accelerometer window as observed: with IMU noise (per sample) and bias (info, drawn at reset)."""
         if not self._imu:
             return window
         noise = self.config.randomization.imu_noise_std * jax.random.normal(key, window.shape)
@@ -385,7 +385,8 @@ class OP3Env(Env):
             "timeout": timeout.astype(jnp.float32), "nonfinite": nonfinite.astype(jnp.float32),
             "acc_sum_x": window[:, 0].sum(), "acc_sum_y": window[:, 1].sum(), "acc_sum_z": window[:, 2].sum(),
             "acc_sq_sum_x": (window[:, 0] ** 2).sum(), "acc_sq_sum_y": (window[:, 1] ** 2).sum(),
-            "acc_sq_sum_z": (window[:, 2] ** 2).sum(), "acc_count": jnp.float32(WINDOW),
+            "acc_sq_sum_z": (window[:, 2] ** 2).sum(),
+            "acc_count": jnp.where(nonfinite, 0.0, jnp.float32(WINDOW)),  # a discarded window adds no samples
         }
         if self.scenario.impacts is not None:
             metrics[IMPACT_METRIC] = jnp.where(nonfinite, 0.0, impulse)

@@ -14,9 +14,11 @@ What is drawn, independently per env and per element, uniformly in the config's 
   damping_scale   every servo joint's damping (dof_damping; the free joint has none)
   platform_height_scale  every staircase platform's height (geom_size z and geom_pos z, so it stays on the
                   floor); `OP3Env.ground_height` reads them from the model, so fall detection follows
-A range of (1, 1) (friction: None) leaves that field alone. IMU noise (per sample) and bias (per episode),
-in m/s^2, are not model fields: `OP3Env` adds them to the accelerometer window it observes (rewards and
-metrics keep the true signal), drawn from the env's info rng.
+A range of (1, 1) (friction: None) leaves that field alone. IMU noise (per sample) and bias (drawn at
+reset), in m/s^2, are not model fields: `OP3Env` adds them to the accelerometer window it observes (rewards
+and metrics keep the true signal), drawn from the env's info rng. Like the start offset and the vibration
+signal, the bias is drawn by `OP3Env.reset`: once per episode in evaluation, but once per env in training,
+where brax's auto-reset replays each env's first reset for all its episodes (`op3mjx.train.training_env`).
 """
 
 from __future__ import annotations

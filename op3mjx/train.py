@@ -937,16 +937,19 @@ def randomization_fn(environment) -> Callable | None:
 def training_env(environment):
     """`environment` adapted for brax's training wrappers (what loop.train / ppo_brax get).
 
-    Two workarounds, both in this innermost wrapper around the un-batched env:
+    Four workarounds, all in this innermost wrapper around the un-batched env:
 
     1. Episode info on auto-reset: brax's AutoResetWrapper (used by loop.train and brax's ppo.train)
-       restores only `pipeline_state` and `obs` of the first state when an episode ends, but OP3Env keeps its
-       episode state in `state.info` (gait_step, phase, last_x, start_x, gait, acc_window), which then carries
-       over: every episode after an env's first starts at gait_step >= episode_steps, times out after one step
-       with the fall_remaining penalty, and gets a bogus progress term (reset x minus the old episode's last
-       x). The wrapper stores the reset info and restores it at the first step of every episode, recognised by
-       EpisodeWrapper's step counter being 0 (AutoReset zeroes it for envs that were done; on the very first
-       step this restores the same values). Assumes action_repeat = 1 (what run() uses).
+       restores only `pipeline_state` and `obs` of the first state when an episode ends, but OP3Env keeps
+       episode state in `state.info` (phase, gait_step, last_x, start_x, gait, acc_window, the balls'
+       launch state), which would otherwise carry over from the finished episode (OP3Env.step takes its
+       clock and progress origin from the restored physics state; the balls' ages and next ball would
+       still be the old episode's). The wrapper stores the reset info and restores it at the first step of every episode,
+       recognised by EpisodeWrapper's step counter being 0 (AutoReset zeroes it for envs that were done; on
+       the very first step this restores the same values). Assumes action_repeat = 1 (what run() uses).
+       So, as in brax generally, every episode of an env replays that env's first reset: its start offset,
+       IMU bias and vibration signal are drawn once per env (num_envs distinct draws per run), not per
+       episode.
     2. `pipeline_state` is a PackedState (no zero-size arrays; see there).
     3. Metrics added by outer wrappers: OP3Env.step returns a new metrics dict, dropping keys a wrapper put in
        (brax's EvalWrapper adds 'reward' at reset), so brax's Evaluator (ppo_brax, train evals) fails with

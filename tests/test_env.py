@@ -134,6 +134,10 @@ def test_nonfinite_physics_ends_only_that_env(batched):
     assert (np.asarray(nxt.metrics["nonfinite"][1:]) == 0).all() and (np.asarray(nxt.done[1:]) == 0).all()
     assert np.isfinite(np.asarray(nxt.obs)).all() and np.isfinite(np.asarray(nxt.reward)).all()
     assert np.isfinite(np.asarray(nxt.pipeline_state.qpos)).all()
+    # the discarded window adds no samples to the episode's acc std; the others add their 128
+    counts = np.asarray(nxt.metrics["acc_count"])
+    assert counts[0] == 0 and (counts[1:] == 128).all()
+    assert all(float(nxt.metrics[f"acc_{s}_{a}"][0]) == 0 for s in ("sum", "sq_sum") for a in "xyz")
 
 
 def test_brax_training_wrappers_auto_reset(flat_env):
