@@ -97,10 +97,16 @@ def _uniform(key: jax.Array, shape: tuple[int, ...], bounds: tuple[float, float]
     return jax.random.uniform(key, shape, minval=bounds[0], maxval=bounds[1])
 
 
+# Folded into every env key before the draws: brax's PPO and our loops hand env i the same key for its
+# model and its resets, and with jax's partitionable threefry `split(key, 5)[1]` (the mass scales) equals
+# `split(key)[1]` (OP3Env.reset's start offset), so without it the two draws would be the same numbers.
+MODEL_STREAM = 0x0D0A
+
+
 def randomize_model(sys, rng: jax.Array, config: RandomizationConfig, where: Targets):
     """(sys_batched, in_axes) for the (num_envs, 2) keys `rng` (module docstring)."""
     def one(key):
-        k_f, k_m, k_kp, k_d, k_h = jax.random.split(key, 5)
+        k_f, k_m, k_kp, k_d, k_h = jax.random.split(jax.random.fold_in(key, MODEL_STREAM), 5)
         out = {}
         if config.friction is not None:
             mu = _uniform(k_f, (len(where.sole_pairs), 1), config.friction)

@@ -334,19 +334,3 @@ def test_init_std_sets_the_starting_exploration_std():
             probe.train_probe("ppo", per_update, init_mean_action=bad)
     with pytest.raises(ValueError, match="init_std"):
         probe.train_probe("ppo", per_update, init_std=0.001)
-
-
-def test_randomization_and_reset_keys_are_independent_streams():
-    from op3mjx.algos import loop
-    rand, reset = loop.env_keys(jax.random.PRNGKey(3), num_devices=2, envs_per_device=5)
-    assert rand.shape == (5, 2) and reset.shape == (2, 5, 2)
-    rand_rows = {tuple(k) for k in np.asarray(rand)}
-    reset_rows = {tuple(k) for k in np.asarray(reset).reshape(-1, 2)}
-    assert len(rand_rows) == 5 and len(reset_rows) == 10 and not rand_rows & reset_rows
-    # the draws made from them differ too (one stream made env i's mass scale its start offset)
-    u_rand = jax.vmap(lambda k: jax.random.uniform(k))(rand)
-    u_reset = jax.vmap(lambda k: jax.random.uniform(k))(reset[0])
-    assert not np.allclose(u_rand, u_reset)
-    again = loop.env_keys(jax.random.PRNGKey(3), num_devices=2, envs_per_device=5)
-    np.testing.assert_array_equal(again[0], rand)
-    np.testing.assert_array_equal(again[1], reset)

@@ -105,6 +105,23 @@ def test_ground_height_follows_randomised_platforms(env, randomized):
     assert np.std(heights) > 0 and float(env.ground_height(x)) == pytest.approx(nominal, rel=1e-6)
 
 
+def test_model_draws_are_independent_of_the_reset_draws(env, randomized):
+    """The training loops hand env i one key for its model and its resets: its mass scales must not be its
+    start offset (with jax's partitionable threefry they were the same uniform draws before MODEL_STREAM)."""
+    _, sys_v, _ = randomized
+    keys = jax.random.split(jax.random.PRNGKey(0), N)  # the keys of the `randomized` fixture
+    start_x = np.asarray(jax.jit(jax.vmap(env.reset))(keys).info["start_x"])
+    u_start = (start_x + env.config.start_x_noise) / (2 * env.config.start_x_noise)
+    cfg, where = RandomizationConfig(), randomize.targets(env.mj_model)
+    scales = {"mass": (_ratio(sys_v.body_mass, env.sys.body_mass)[:, where.robot_bodies], cfg.mass_scale),
+              "kp": (_ratio(sys_v.actuator_gainprm[..., 0], env.sys.actuator_gainprm[:, 0])[:, where.actuators],
+                     cfg.kp_scale),
+              "friction": (np.asarray(sys_v.pair_friction)[:, where.sole_pairs, 0], cfg.friction)}
+    for name, (s, (lo, hi)) in scales.items():
+        u = (s - lo) / (hi - lo)
+        assert np.abs(u - u_start[:, None]).max(axis=0).min() > 1e-3, name  # no column tracks it
+
+
 def test_imu_noise_and_bias_per_env_and_per_step():
     cfg = RandomizationConfig(imu_noise_std=0.3, imu_bias_std=0.5)
     env = OP3Env(EnvConfig(terrain="flat", preprocess="raw", randomization=cfg))

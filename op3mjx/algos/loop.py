@@ -403,15 +403,16 @@ def train(
     key = jax.random.PRNGKey(seed)
     key_policy, key_value, key_env, key_eval, key_train = jax.random.split(key, 5)
 
-    randomization_keys, reset_keys = env_keys(key_env, ndev, envs_per_device)
     v_randomization_fn = None
     if randomization_fn is not None:  # all devices share one randomisation
-        v_randomization_fn = functools.partial(randomization_fn,
-                                               rng=randomization_keys)
+        v_randomization_fn = functools.partial(
+            randomization_fn, rng=jax.random.split(key_env, envs_per_device))
     wrap = wrap_env_fn or wrap_for_training
     env = wrap(environment, episode_length=episode_length,
                action_repeat=action_repeat, randomization_fn=v_randomization_fn)
 
+    reset_keys = jnp.reshape(jax.random.split(key_env, num_envs),
+                             (ndev, envs_per_device, -1))
     env_state = jax.pmap(env.reset, axis_name=AXIS, devices=devices)(reset_keys)
     if "final_obs" not in env_state.info:
         raise ValueError("the wrapped env must record state.info['final_obs'] "
@@ -547,16 +548,6 @@ def _restore_or_fresh(checkpointer, resume: bool, ts_host, env_host, meta):
             f"checkpoint {latest} holds update_step {int(ts_host.update_step)}")
     logging.info("resumed from %s at update %d", checkpointer.directory, latest)
     return ts_host, env_host
-
-
-def env_keys(key_env: jax.Array, num_devices: int, envs_per_device: int):
-    """Per-env keys for the randomised models (envs_per_device, 2), shared by all devices, and for the
-    resets (num_devices, envs_per_device, 2), drawn from independent streams: with one stream, env i's
-    model draws (e.g. its mass scales) and its reset draws (its start offset) would be the same numbers."""
-    randomization = jax.random.split(jax.random.fold_in(key_env, 1), envs_per_device)
-    reset = jnp.reshape(jax.random.split(key_env, num_devices * envs_per_device),
-                        (num_devices, envs_per_device, -1))
-    return randomization, reset
 
 
 def _make_evaluator(eval_env, make_policy, episode_length, action_repeat,
