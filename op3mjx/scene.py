@@ -124,6 +124,9 @@ class SimConfig:
     force_limit: servo torque limit (N m); 5.0 is the public model's fit, the XM430 stalls at ~4.1.
     solver: constraint solver, one of SOLVERS: "newton" (MuJoCo's default) or "cg" (conjugate gradient:
       cheaper iterations, so it needs more of them; see benchmarks/README.md for the measured trade-off).
+    eulerdamp: integrate joint damping implicitly (MuJoCo's default). Off (the public MJX OP3 model's
+      setting) saves MJX one extra mass-matrix factorisation and solve per step; explicit damping is
+      stable here (timestep x damping / (armature + link inertia) << 1).
     """
 
     timestep: float = 0.3 / 128
@@ -132,6 +135,7 @@ class SimConfig:
     body_contacts: bool = False
     force_limit: float = 5.0
     solver: str = "newton"
+    eulerdamp: bool = True
 
     def __post_init__(self):
         if self.timestep <= 0 or self.iterations < 1 or self.ls_iterations < 1 or self.force_limit <= 0:
@@ -209,6 +213,8 @@ def build_spec(terrain: str | TerrainConfig = "flat", sim: SimConfig = SimConfig
     spec.option.iterations = sim.iterations
     spec.option.solver = SOLVERS[sim.solver]
     spec.option.ls_iterations = sim.ls_iterations
+    if not sim.eulerdamp:
+        spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_EULERDAMP
     for actuator in spec.actuators:
         actuator.forcerange = [-sim.force_limit, sim.force_limit]
 
