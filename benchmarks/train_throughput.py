@@ -23,6 +23,7 @@ the evals at the chunk boundaries. Training uses every local device, as the loop
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import time
 from pathlib import Path
@@ -30,7 +31,7 @@ from typing import Any
 
 import jax
 
-from benchmarks import common
+from benchmarks import common, physics_throughput
 from op3mjx import env as env_lib
 from op3mjx import preprocess, scene
 from op3mjx.algos import ALGORITHMS
@@ -112,8 +113,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--terrain", default="paper", choices=list(scene.TERRAIN_PRESETS))
     parser.add_argument("--preprocess", default="wavelet", choices=list(preprocess.PREPROCESSINGS))
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--sim", default="", help="SimConfig overrides, e.g. iterations=1,eulerdamp=0 (default: none)")
     parser.add_argument("--out", default=str(common.RESULTS_DIR), help="results folder")
     args = parser.parse_args(argv)
+    try:
+        sim = physics_throughput.parse_sim(args.sim)
+    except ValueError as e:
+        parser.error(f"--sim: {e}")
     info = common.device_info()
     num_envs = args.num_envs or (8192 if info["platform"] == "gpu" else 8)
     if num_envs <= 0 or args.chunks < 3:
@@ -126,12 +132,13 @@ def main(argv: list[str] | None = None) -> None:
     if timesteps < needed:
         parser.error(f"--timesteps {timesteps} is too few: {args.chunks + 1} chunks of at least one update "
                      f"of {num_envs} envs x the unroll length need {needed}")
-    env = env_lib.make_env(args.terrain, args.preprocess)
+    env = env_lib.make_env(args.terrain, args.preprocess, sim=sim)
     episode_length = args.episode_length or env.config.episode_steps
     if episode_length <= 0:
         parser.error("--episode-length must be positive")
 
-    config = {"terrain": args.terrain, "preprocess": args.preprocess, "timesteps": timesteps, "chunks": args.chunks,
+    config = {"terrain": args.terrain, "preprocess": args.preprocess, "sim": dataclasses.asdict(sim),
+              "timesteps": timesteps, "chunks": args.chunks,
               "episode_length": episode_length, "seed": args.seed,
               "physics_steps_per_env_step": PHYSICS_STEPS_PER_ENV_STEP}
     rows = []

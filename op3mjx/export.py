@@ -78,7 +78,7 @@ def env_config_from_dict(data: Mapping[str, Any]) -> EnvConfig:
     if "reward" in data:
         data["reward"] = RewardConfig(**data["reward"]) if isinstance(data["reward"], Mapping) else data["reward"]
     if "sim" in data:
-        data["sim"] = scene.SimConfig(**data["sim"]) if isinstance(data["sim"], Mapping) else data["sim"]
+        data["sim"] = scene.SimConfig.from_dict(data["sim"]) if isinstance(data["sim"], Mapping) else data["sim"]
     if isinstance(data.get("scenario"), Mapping):
         data["scenario"] = scenarios.ScenarioConfig.from_dict(data["scenario"])
     if isinstance(data.get("randomization"), Mapping):

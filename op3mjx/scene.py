@@ -21,7 +21,8 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import TYPE_CHECKING
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, ClassVar
 
 import mujoco
 import numpy as np
@@ -113,20 +114,25 @@ class SimConfig:
       physics steps and the accelerometer is sampled once per physics step (the study's 128 values
       per step).
     iterations / ls_iterations: Newton solver budget; small budgets are what make MJX fast. On an H200
-      at 8192 envs the paper staircase ran 2.38M physics steps/s with 1 / 4 (the public MJX OP3
-      model's setting), 1.61M with 2 / 6, 1.03M with 4 / 8 and body contacts
-      (benchmarks/results/2026-12-13_nvidia_h200_physics_throughput.md). We use 2 / 4: with a single
-      iteration the contact solve is loose enough that the open-loop walk at 0.02 m steps veers
-      10 deg and drifts 0.16 m in 10 s, against 5 deg and 0.08 m with 2 (and 5 deg / 0.07 m with 4 / 8).
+      at 8192 envs the paper staircase ran 2.38M physics steps/s with 1 / 4, 1.68M with 2 / 4, 1.61M with
+      2 / 6 and 1.03M with 4 / 8 and body contacts (benchmarks/results/2026-12-13_nvidia_h200_physics_throughput.md,
+      2026-12-15_nvidia_h200_env_throughput.md). We use 2 / 4: with a single iteration (and eulerdamp on)
+      the contact solve is loose enough that the open-loop walk at 0.02 m steps veers 10 deg and drifts
+      0.16 m in 10 s, against 5 deg and 0.08 m with 2 (and 5 deg / 0.07 m with 4 / 8).
+    eulerdamp: integrate joint damping implicitly (MuJoCo's default). On, MJX factorises and solves the
+      mass matrix a second time every step, with the constraint forces the solver found against M alone.
+      Off (as in the public MJX OP3 model) damping is explicit, stable here since timestep x damping /
+      armature = 0.06, and one solver iteration then walks within 1.6 deg / 0.03 m of the converged walk
+      (benchmarks/results/2026-12-20_native_walk_accuracy_eulerdamp.md): 1 / 4 with eulerdamp off is the
+      candidate for a faster default, waiting for its GPU rate and for the results tied to today's physics
+      (oracle schedules, warm starts) to be redone. Stored configs that predate the field ran with it on
+      (LEGACY_FIELDS).
     body_contacts: trunk, head and knees collide with the floor, so a fall lands visibly (demos and
       videos). Off for training: falls end the episode by height/tilt thresholds anyway, and the
       seven extra contacts cost MJX time.
     force_limit: servo torque limit (N m); 5.0 is the public model's fit, the XM430 stalls at ~4.1.
     solver: constraint solver, one of SOLVERS: "newton" (MuJoCo's default) or "cg" (conjugate gradient:
       cheaper iterations, so it needs more of them; see benchmarks/README.md for the measured trade-off).
-    eulerdamp: integrate joint damping implicitly (MuJoCo's default). Off (the public MJX OP3 model's
-      setting) saves MJX one extra mass-matrix factorisation and solve per step; explicit damping is
-      stable here (timestep x damping / (armature + link inertia) << 1).
     """
 
     timestep: float = 0.3 / 128
@@ -136,6 +142,14 @@ class SimConfig:
     force_limit: float = 5.0
     solver: str = "newton"
     eulerdamp: bool = True
+
+    # the value a stored config (policy.json, config.json) that predates a field ran with
+    LEGACY_FIELDS: ClassVar[dict] = {"eulerdamp": True}
+
+    @classmethod
+    def from_dict(cls, data: Mapping) -> "SimConfig":
+        """SimConfig from its stored (JSON) form, fields missing from old files at their LEGACY_FIELDS value."""
+        return cls(**{**cls.LEGACY_FIELDS, **data})
 
     def __post_init__(self):
         if self.timestep <= 0 or self.iterations < 1 or self.ls_iterations < 1 or self.force_limit <= 0:

@@ -300,8 +300,10 @@ def convert(value: Any, hint: Any, name: str) -> Any:
 
 
 def from_dict(cls: type, data: dict, name: str = "") -> Any:
-    """Dataclass `cls` from a (JSON) dict, converting every field by its type; unknown keys raise."""
+    """Dataclass `cls` from a (JSON) dict, converting every field by its type; unknown keys raise.
+    Fields an old file lacks take `cls.LEGACY_FIELDS`' values where it has them (scene.SimConfig)."""
     hints = typing.get_type_hints(cls)
+    data = {**getattr(cls, "LEGACY_FIELDS", {}), **data}
     unknown = sorted(set(data) - set(hints))
     if unknown:
         raise RunConfigError(f"unknown field(s) {unknown} for {cls.__name__}; valid: {sorted(hints)}")
@@ -590,6 +592,14 @@ def _identity(plan: Plan) -> dict:
     })
 
 
+def _with_legacy_fields(identity: dict) -> dict:
+    """A stored identity with the sim fields it predates at the values it ran with (SimConfig.LEGACY_FIELDS)."""
+    sim = identity.get("env_config", {}).get("sim")
+    if not isinstance(sim, dict):
+        return identity
+    return {**identity, "env_config": {**identity["env_config"], "sim": {**scene.SimConfig.LEGACY_FIELDS, **sim}}}
+
+
 def _flatten(d: Any, prefix: str = "") -> dict:
     if isinstance(d, dict):
         out = {}
@@ -627,7 +637,7 @@ def _inspect_out_dir(plan: Plan) -> _DirState:
         except (OSError, ValueError, AttributeError) as e:
             raise RunConfigError(f"{out / CONFIG_FILE} is not a readable op3mjx.train config ({e}); "
                                  "use another --out") from e
-        old = _flatten(previous.get("identity", {}))
+        old = _flatten(_with_legacy_fields(previous.get("identity", {})))
         new = _flatten(_identity(plan))
         diffs = [f"{k}: {old[k]!r} in the run dir, {new[k]!r} now" for k in sorted(new) if k in old and old[k] != new[k]]
         if diffs:

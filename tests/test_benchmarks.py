@@ -103,7 +103,9 @@ def test_scaling(tmp_path, compile_cache):
 
 def test_train_throughput(tmp_path, compile_cache):
     result = run_script("train_throughput", ["--algos", "a2c", "--num-envs", "2", "--chunks", "3",
-                                             "--preprocess", "raw"], tmp_path, compile_cache)
+                                             "--preprocess", "raw", "--sim", "iterations=1,eulerdamp=0"],
+                        tmp_path, compile_cache)
+    assert (result["config"]["sim"]["iterations"], result["config"]["sim"]["eulerdamp"]) == (1, False)
     (row,) = result["rows"]
     assert row["algo"] == "a2c" and row["status"] == "ok"
     assert row["env_steps"] == 4 * 2 * 5 and len(row["chunks"]) == 4  # 4 chunks of one update: 2 envs x unroll 5
@@ -119,6 +121,7 @@ def test_train_throughput(tmp_path, compile_cache):
     (profile_env_step, ["--num-envs", "0"], "--num-envs must be positive"),
     (train_throughput, ["--algos", "a2c", "--num-envs", "2", "--timesteps", "10"], "--timesteps 10 is too few"),
     (train_throughput, ["--chunks", "2"], "--chunks >= 3"),
+    (train_throughput, ["--sim", "iteration=1"], "unknown SimConfig field 'iteration'"),
 ])
 def test_bad_sizes_are_clear_errors(module, args, message, capsys):
     with pytest.raises(SystemExit) as exit_info:

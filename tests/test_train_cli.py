@@ -27,7 +27,7 @@ import numpy as np
 import pytest
 
 from op3mjx import env as env_lib
-from op3mjx import run_io, train
+from op3mjx import export, run_io, train
 from op3mjx.algos import checkpoint
 from op3mjx.algos.base import with_exploration_std
 
@@ -277,6 +277,26 @@ def test_api_validation_and_typed_overrides(tmp_path, nothing_built):
     assert train._identity(train.validate(train.config_from_args(args))) == train._identity(plan)
     with pytest.raises(train.RunConfigError, match="vf_minibatches"):
         train.validate(dataclasses.replace(cfg, num_envs=3, algo_overrides=(("unroll_length", 3),)))
+
+
+def test_configs_stored_before_eulerdamp_existed_keep_it_on(tmp_path, nothing_built):
+    """Runs and policies written before SimConfig.eulerdamp ran with MuJoCo's implicit damping: a reader of
+    their files gets it on, and a --resume of such a run with it off is refused."""
+    plan = train.validate(train.RunConfig(algo="ppo", preprocess="raw", terrain="flat", num_envs=4, timesteps=100,
+                                          seed=0, out_dir=str(tmp_path / "run"), resume=True,
+                                          env_overrides=(("sim.eulerdamp", "false"),)))
+    assert plan.env_config.sim.eulerdamp is False
+    identity = train._identity(plan)
+    del identity["env_config"]["sim"]["eulerdamp"]
+    (tmp_path / "run").mkdir()
+    run_io.write_json(tmp_path / "run" / "config.json", {"format": train.FORMAT, "identity": identity})
+    with pytest.raises(train.RunConfigError, match="eulerdamp: True in the run dir, False now"):
+        train._inspect_out_dir(plan)
+    stored = export.env_config_to_dict(plan.env_config)
+    del stored["sim"]["eulerdamp"]
+    assert export.env_config_from_dict(stored).sim.eulerdamp is True
+    assert train.from_dict(env_lib.EnvConfig, identity["env_config"], "env").sim.eulerdamp is True
+    assert train.from_dict(env_lib.EnvConfig, train._identity(plan)["env_config"], "env") == plan.env_config
 
 
 def test_bad_input_exit_code_through_the_real_cli(tmp_path):

@@ -68,6 +68,24 @@ def test_walks_at_the_xm430_torque_limit():
     assert not result.fell and result.distance_m > 1.5
 
 
+def test_one_iteration_walks_like_the_converged_solver_with_eulerdamp_off():
+    """With explicit damping (eulerdamp off) one Newton iteration walks as straight as 4 / 8 iterations do (10 s
+    walks at 0.02, 0.03, 0.04 m steps: one walk's heading is chaotic, their mean is not); with implicit damping
+    it veers (18 walks: 7.2 deg mean against 3.1 converged)."""
+    def mean_walk(iterations, ls_iterations, eulerdamp):
+        sim = scene.SimConfig(iterations=iterations, ls_iterations=ls_iterations, eulerdamp=eulerdamp)
+        assert bool(scene.build_model("flat", sim).opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP) != eulerdamp
+        walks = [walk.walk("flat", 10.0, length, sim=sim) for length in (0.02, 0.03, 0.04)]
+        assert not any(w.fell for w in walks)
+        return (np.mean([w.heading_change_deg for w in walks]), np.mean([w.drift_m for w in walks]),
+                np.array([w.distance_m for w in walks]))
+
+    (h1, d1, x1), (h4, d4, x4) = mean_walk(1, 4, False), mean_walk(4, 8, False)
+    assert h1 <= h4 + 1.5 and d1 <= d4 + 0.03
+    np.testing.assert_allclose(x1, x4, atol=0.1)
+    assert mean_walk(1, 4, True)[0] > h4 + 1.5
+
+
 def test_conjugate_gradient_solver_walks_straight_with_three_iterations():
     """SimConfig.solver reaches the model, and CG at 3 iterations keeps the 10 s walk on course."""
     sim = scene.SimConfig(solver="cg", iterations=3)
