@@ -36,23 +36,10 @@ def load_models(names: list[str]) -> dict[str, tuple[mujoco.MjModel, str]]:
             models[name] = (mujoco.MjModel.from_xml_path(str(path)), "stand_bent_knees")
         elif name.startswith("ours_"):
             terrain, _, overrides = name.removeprefix("ours_").partition(":")
-            models[name] = (scene.build_model(terrain, parse_sim(overrides)), "stand")
+            models[name] = (scene.build_model(terrain, scene.sim_config_from_overrides(overrides)), "stand")
         else:
             raise ValueError(f"unknown model {name!r}; use ours_<terrain> ({', '.join(scene.TERRAIN_PRESETS)}) or reference")
     return models
-
-
-def parse_sim(overrides: str) -> scene.SimConfig:
-    """'iterations=1,body_contacts=0' -> SimConfig with those fields changed."""
-    fields = {f.name: f.type for f in __import__("dataclasses").fields(scene.SimConfig)}
-    changes = {}
-    for item in filter(None, overrides.split(",")):
-        key, _, value = item.partition("=")
-        if key not in fields:
-            raise ValueError(f"unknown SimConfig field {key!r}; valid: {', '.join(fields)}")
-        default = getattr(scene.SimConfig(), key)
-        changes[key] = bool(int(value)) if isinstance(default, bool) else type(default)(value)
-    return scene.SimConfig(**changes)
 
 
 def standing_data(model: mujoco.MjModel, key: str) -> mujoco.MjData:

@@ -31,7 +31,7 @@ from typing import Any
 
 import jax
 
-from benchmarks import common, physics_throughput
+from benchmarks import common
 from op3mjx import env as env_lib
 from op3mjx import preprocess, scene
 from op3mjx.algos import ALGORITHMS
@@ -117,7 +117,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", default=str(common.RESULTS_DIR), help="results folder")
     args = parser.parse_args(argv)
     try:
-        sim = physics_throughput.parse_sim(args.sim)
+        sim = scene.sim_config_from_overrides(args.sim)
     except ValueError as e:
         parser.error(f"--sim: {e}")
     info = common.device_info()

@@ -59,6 +59,8 @@ what it senses, which is what the RL runs on randomised robots (`op3mjx.train --
         --stair-climb-from results/oracle_gait_search/paper_x4.json --stair-climb-at 2 --sigma 0.08 \
         --terrain flat paper_x4 --samples 300 --out /tmp/aware.json
     python -m experiments.oracle_gait_search --trigger step --around results/oracle_gait_search/paper_x4.json \
+        --sigma 0 --samples 1 --sim iterations=1,eulerdamp=0     # in other physics (SimConfig overrides)
+    python -m experiments.oracle_gait_search --trigger step --around results/oracle_gait_search/paper_x4.json \
         --keep-climb-at --sigma 0.15 --height-scales 0.75,1,1.25 --samples 150 --out /tmp/heights.json
     python -m experiments.oracle_gait_search --trigger step --around results/oracle_gait_search/paper_x4.json \
         --keep-climb-at --sigma 0.15 --randomize-robot 6 --samples 100 --seed 2 --out /tmp/robots.json
@@ -276,11 +278,12 @@ def load_step_schedule(path: str | Path) -> dict:
 
 
 def check_step_schedule_mjx(policy: deploy.Policy, terrain: str, schedule: dict, episodes: int,
-                            seed: int) -> dict:
-    """The step-timed `schedule` (a result row with climb_at) in the MJX training env, `episodes` episodes
-    from the training evaluation's start offsets of `seed`: `rollout.EvalResult.summary()` + per-episode
-    success."""
+                            seed: int, sim: scene.SimConfig | None = None) -> dict:
+    """The step-timed `schedule` (a result row with climb_at) in the MJX training env (in `sim`, default the
+    policy's physics), `episodes` episodes from the training evaluation's start offsets of `seed`:
+    `rollout.EvalResult.summary()` + per-episode success."""
     config = dataclasses.replace(evaluate.env_config_for(policy, terrain), observe_gait_step=True)
+    config = dataclasses.replace(config, sim=sim) if sim is not None else config
     act = step_schedule_teacher(policy, config, schedule)
     result = rollout.evaluate(OP3Env(config), act, num_episodes=episodes, seed=seed)
     return {**result.summary(), "success_per_episode": result.success.astype(int).tolist()}
@@ -298,6 +301,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--randomize", nargs="*", default=[], metavar="FIELD=VALUE",
                    help="with --randomize-robot: change a range (as op3mjx.evaluate --randomize), e.g. kp_scale=0.9,1.1")
     p.add_argument("--samples", type=int, default=60)
+    p.add_argument("--sim", default="", help="physics: SimConfig overrides of the env's default, e.g. "
+                   "iterations=1,eulerdamp=0 (as benchmarks.physics_throughput's model suffix)")
     p.add_argument("--offsets", default="-0.04,-0.02,0,0.02,0.04",
                    help="start x offsets (m), comma-separated (a leading minus needs --offsets=...)")
     p.add_argument("--seed", type=int, default=0)
@@ -325,10 +330,14 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--keep-climb-at and --stair-climb-from need --around and --trigger step")
     if args.climb_at is not None and args.trigger != "step":
         p.error("--climb-at needs --trigger step")
+    try:
+        sim = scene.sim_config_from_overrides(args.sim)
+    except ValueError as err:
+        p.error(f"--sim: {err}")
     if args.mjx_check:
         if len(args.terrain) > 1:
             p.error("--mjx-check runs on one --terrain")
-        return _mjx_check(args)
+        return _mjx_check(args, sim if args.sim else None)
     offsets = [float(v) for v in args.offsets.split(",")]
     try:
         scales = [float(v) for v in args.height_scales.split(",")]
@@ -349,7 +358,7 @@ def main(argv: list[str] | None = None) -> int:
         setups = []
         for name in dict.fromkeys(args.terrain):
             for terrain in scaled_terrains(name, scales):
-                config = EnvConfig(terrain=terrain, preprocess=policy.preprocessing)
+                config = EnvConfig(terrain=terrain, preprocess=policy.preprocessing, sim=sim)
                 model = scene.build_model(terrain, config.sim)
                 if args.randomize_robot:
                     model = [m for _, m in randomize.native_episodes(terrain, config.sim, robots, robot_keys)]
@@ -386,7 +395,7 @@ def main(argv: list[str] | None = None) -> int:
     results.sort(key=rank_key)
     report = {"terrain": args.terrain[0] if len(setups) == 1 else [name for name, _, _ in setups],
               "offsets": offsets, "seed": args.seed, "samples": args.samples,
-              "trigger": args.trigger, "height_scales": scales,
+              "trigger": args.trigger, "height_scales": scales, "sim": dataclasses.asdict(sim),
               "randomized_robots": args.randomize_robot and {"count": args.randomize_robot,
                                                             "ranges": dataclasses.asdict(robots)},
               "around": around, "sigma": args.sigma if around else None,
@@ -404,7 +413,7 @@ def _crossings(row: dict) -> str:
     return ", ".join(f"{k} {v}/{n}" for k, v in per.items()) if per else f"{row['crossed']}/{n}"
 
 
-def _mjx_check(args: argparse.Namespace) -> int:
+def _mjx_check(args: argparse.Namespace, sim: scene.SimConfig | None) -> int:
     try:
         schedule = load_step_schedule(args.mjx_check)
     except (OSError, ValueError, KeyError, IndexError) as err:
@@ -412,11 +421,12 @@ def _mjx_check(args: argparse.Namespace) -> int:
     t0 = time.time()
     try:
         summary = check_step_schedule_mjx(deploy.Policy.load(POLICY_DIR), args.terrain[0], schedule,
-                                          args.mjx_episodes, args.eval_seed)
+                                          args.mjx_episodes, args.eval_seed, sim)
     except ValueError as err:
         sys.exit(str(err))
     report = {"what": "the step-timed schedule of --mjx-check in the MJX training env (clock observed)",
               "source": str(args.mjx_check), "terrain": args.terrain[0], "eval_seed": args.eval_seed,
+              "sim": args.sim or "the policy's",
               "schedule": schedule, "seconds": time.time() - t0, "device": str(jax.devices()[0]), **summary}
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)

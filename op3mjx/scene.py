@@ -158,6 +158,22 @@ class SimConfig:
             raise ValueError(f"unknown solver {self.solver!r}; valid: {', '.join(SOLVERS)}")
 
 
+def sim_config_from_overrides(overrides: str) -> SimConfig:
+    """'iterations=1,eulerdamp=0' -> the default SimConfig with those fields changed (booleans as 0 / 1)."""
+    defaults, changes = SimConfig(), {}
+    for item in filter(None, overrides.split(",")):
+        key, _, value = item.partition("=")
+        if key not in {f.name for f in dataclasses.fields(SimConfig)}:
+            raise ValueError(f"unknown SimConfig field {key!r}; valid: "
+                             f"{', '.join(f.name for f in dataclasses.fields(SimConfig))}")
+        default = getattr(defaults, key)
+        try:
+            changes[key] = bool(int(value)) if isinstance(default, bool) else type(default)(value)
+        except ValueError:
+            raise ValueError(f"SimConfig {key}={value!r}: not a {'0 / 1' if isinstance(default, bool) else type(default).__name__}") from None
+    return SimConfig(**changes)
+
+
 def _load_robot_spec() -> mujoco.MjSpec:
     if not ROBOT_XML.is_file():
         raise FileNotFoundError(f"robot model not found: {ROBOT_XML} (the op3mjx assets folder is incomplete)")

@@ -204,3 +204,18 @@ def test_randomized_robots_multiply_the_episodes_and_are_recorded(tmp_path):
     for bad in (["--randomize", "kp_scale=0.9,1.1"], ["--randomize-robot", "2", "--randomize", "platform_height_scale=0.5,1"]):
         with pytest.raises(SystemExit):
             og.main(args + bad)
+
+
+def test_sim_overrides_reach_the_episodes_and_are_recorded(tmp_path):
+    """--sim: the search runs in that physics (the committed schedule, tuned at 2 Newton iterations, crosses
+    from 1 of its 41 offsets at 1; from offset 0 at 2, see the test above) and the report records it."""
+    out = tmp_path / "sim.json"
+    args = ["--trigger", "step", "--around", str(RESULTS), "--sigma", "0", "--samples", "1", "--offsets=0.0",
+            "--out", str(out)]
+    assert og.main(args + ["--sim", "iterations=1"]) == 0
+    report = json.loads(out.read_text())
+    assert (report["sim"]["iterations"], report["sim"]["eulerdamp"]) == (1, True)
+    assert report["results"][0]["crossed"] == 0
+    for bad in ("iteration=1", "eulerdamp=yes"):
+        with pytest.raises(SystemExit):
+            og.main(args + ["--sim", bad])
