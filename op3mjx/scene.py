@@ -122,8 +122,9 @@ class SimConfig:
     eulerdamp: integrate joint damping implicitly (MuJoCo's default). On, MJX factorises and solves the
       mass matrix a second time every step, with the constraint forces the solver found against M alone.
       Off (as in the public MJX OP3 model) damping is explicit, stable here since timestep x damping /
-      armature = 0.06, and one solver iteration then walks within 1.6 deg / 0.03 m of the converged walk
-      (benchmarks/results/2026-12-20_native_walk_accuracy_eulerdamp.md): 1 / 4 with eulerdamp off is the
+      armature = 0.06, and one solver iteration then walks as straight as the converged solver (18 walks of
+      10 s: 2.4 deg mean heading change, 3.1 at 4 / 8, 7.2 at 1 / 4 with eulerdamp on;
+      benchmarks/results/2026-12-20_native_walk_accuracy_eulerdamp.md): 1 / 4 with eulerdamp off is the
       candidate for a faster default, waiting for its GPU rate and for the results tied to today's physics
       (oracle schedules, warm starts) to be redone. Stored configs that predate the field ran with it on
       (LEGACY_FIELDS).
