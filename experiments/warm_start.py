@@ -25,6 +25,7 @@ observed; the first terrain's); a PPO run with another network or observation si
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -64,13 +65,20 @@ def main(argv: list[str] | None = None) -> int:
                    "the same noise) and add its states, labelled by the teacher, before refitting (DAgger)")
     p.add_argument("--eval-episodes", type=int, default=32, help="held episodes for the clone and teacher (0: none)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sim", default="", help="physics: SimConfig overrides of the env's default, e.g. "
+                   "iterations=1,eulerdamp=0 (kept in the run dir's env config, so a PPO run from it needs the same)")
     p.add_argument("--out", required=True, help="run dir to write (policy.json, params.msgpack, warm_start.json)")
     args = p.parse_args(argv)
     if args.num_envs < 1 or args.eval_episodes < 0 or args.dagger_rounds < 0:
         p.error("--num-envs must be >= 1, --eval-episodes and --dagger-rounds >= 0")
+    try:
+        sim = scene.sim_config_from_overrides(args.sim)
+    except ValueError as err:
+        p.error(f"--sim: {err}")
     network = train.NetworkConfig()
     terrains = list(dict.fromkeys(args.terrain))
-    configs = [env_lib.EnvConfig(terrain=t, preprocess=args.preprocess, observe_gait_step=True) for t in terrains]
+    configs = [env_lib.EnvConfig(terrain=t, preprocess=args.preprocess, observe_gait_step=True, sim=sim)
+               for t in terrains]
     try:
         schedule = oracle_gait_search.load_step_schedule(args.schedule)
         gait_policy = deploy.Policy.load(oracle_gait_search.POLICY_DIR)
@@ -115,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
             "terrain": terrains[0] if len(terrains) == 1 else terrains, "preprocess": args.preprocess, "num_envs": args.num_envs,
             "noise_std": args.noise_std, "noisy_fraction": args.noisy_fraction, "init_std": args.init_std,
             "epochs": args.epochs, "learning_rate": args.learning_rate, "discount": args.discount,
-            "dagger_rounds": args.dagger_rounds,
+            "dagger_rounds": args.dagger_rounds, "sim": dataclasses.asdict(sim),
             "samples": len(demos.obs), "rounds": rounds, "fit": fit, "seconds": time.time() - t0, "eval_seed": train.EVAL_SEED,
             "evaluation": evaluation, "device": str(jax.devices()[0])}
     out = imitate.write_warm_start(args.out, params, network, configs[0], info)

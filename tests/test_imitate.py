@@ -77,7 +77,7 @@ def test_reward_to_go_stops_at_the_episode_end():
     np.testing.assert_allclose(ret, [[1.0 + 0.9 * 2.0, 5.0], [2.0, 0.0], [0.0, 0.0]], rtol=1e-6)
 
 
-def test_warm_start_cli_refuses_a_missing_or_position_timed_schedule(tmp_path):
+def test_warm_start_cli_refuses_a_missing_or_position_timed_schedule_and_bad_physics(tmp_path):
     from experiments import warm_start
     with pytest.raises(SystemExit, match="--schedule"):
         warm_start.main(["--schedule", str(tmp_path / "missing.json"), "--out", str(tmp_path / "ws")])
@@ -85,4 +85,6 @@ def test_warm_start_cli_refuses_a_missing_or_position_timed_schedule(tmp_path):
     position.write_text('{"results": [{"climb": {}, "cruise": {}, "near_m": 0.05, "far_m": 0.15}]}')
     with pytest.raises(SystemExit, match="step-timed"):
         warm_start.main(["--schedule", str(position), "--out", str(tmp_path / "ws")])
+    with pytest.raises(SystemExit):
+        warm_start.main(["--sim", "iteration=1", "--out", str(tmp_path / "ws")])
     assert not (tmp_path / "ws").exists()
