@@ -426,7 +426,7 @@ def _mjx_check(args: argparse.Namespace, sim: scene.SimConfig | None) -> int:
         sys.exit(str(err))
     report = {"what": "the step-timed schedule of --mjx-check in the MJX training env (clock observed)",
               "source": str(args.mjx_check), "terrain": args.terrain[0], "eval_seed": args.eval_seed,
-              "sim": args.sim or "the policy's",
+              "sim": dataclasses.asdict(sim) if sim is not None else "the policy's",
               "schedule": schedule, "seconds": time.time() - t0, "device": str(jax.devices()[0]), **summary}
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -162,11 +162,11 @@ class SimConfig:
 def sim_config_from_overrides(overrides: str) -> SimConfig:
     """'iterations=1,eulerdamp=0' -> the default SimConfig with those fields changed (booleans as 0 / 1)."""
     defaults, changes = SimConfig(), {}
+    names = [f.name for f in dataclasses.fields(SimConfig)]
     for item in filter(None, overrides.split(",")):
         key, _, value = item.partition("=")
-        if key not in {f.name for f in dataclasses.fields(SimConfig)}:
-            raise ValueError(f"unknown SimConfig field {key!r}; valid: "
-                             f"{', '.join(f.name for f in dataclasses.fields(SimConfig))}")
+        if key not in names:
+            raise ValueError(f"unknown SimConfig field {key!r}; valid: {', '.join(names)}")
         default = getattr(defaults, key)
         try:
             changes[key] = bool(int(value)) if isinstance(default, bool) else type(default)(value)
