@@ -115,19 +115,17 @@ class SimConfig:
       per step).
     iterations / ls_iterations: Newton solver budget; small budgets are what make MJX fast. On an H200
       at 8192 envs the paper staircase ran 2.38M physics steps/s with 1 / 4, 1.68M with 2 / 4, 1.61M with
-      2 / 6 and 1.03M with 4 / 8 and body contacts (benchmarks/results/2026-12-13_nvidia_h200_physics_throughput.md,
-      2026-12-15_nvidia_h200_env_throughput.md). We use 2 / 4: with a single iteration (and eulerdamp on)
-      the contact solve is loose enough that the open-loop walk at 0.02 m steps veers 10 deg and drifts
-      0.16 m in 10 s, against 5 deg and 0.08 m with 2 (and 5 deg / 0.07 m with 4 / 8).
+      2 / 6 and 1.03M with 4 / 8 and body contacts, all with eulerdamp on
+      (benchmarks/results/2026-12-13_nvidia_h200_physics_throughput.md, 2026-12-15_nvidia_h200_env_throughput.md).
+      We use 1 / 4 with eulerdamp off (until 2026-12-20: 2 / 4 with it on, which every result made before then
+      ran in; their stored configs say so).
     eulerdamp: integrate joint damping implicitly (MuJoCo's default). On, MJX factorises and solves the
-      mass matrix a second time every step, with the constraint forces the solver found against M alone.
+      mass matrix a second time every step, with the constraint forces the solver found against M alone, and
+      one solver iteration is then loose: the open-loop walk veers 7.2 deg mean in 10 s (18 walks, max 16.5).
       Off (as in the public MJX OP3 model) damping is explicit, stable here since timestep x damping /
-      armature = 0.06, and one solver iteration then walks as straight as the converged solver (18 walks of
-      10 s: 2.4 deg mean heading change, 3.1 at 4 / 8, 7.2 at 1 / 4 with eulerdamp on;
-      benchmarks/results/2026-12-20_native_walk_accuracy_eulerdamp.md): 1 / 4 with eulerdamp off is the
-      candidate for a faster default, waiting for its GPU rate and for the results tied to today's physics
-      (oracle schedules, warm starts) to be redone. Stored configs that predate the field ran with it on
-      (LEGACY_FIELDS).
+      armature = 0.06, and one iteration walks as straight as the converged 4 / 8 solver (2.4 deg mean
+      against 3.1; benchmarks/results/2026-12-20_native_walk_accuracy_eulerdamp.md). Stored configs that
+      predate the field ran with it on (LEGACY_FIELDS).
     body_contacts: trunk, head and knees collide with the floor, so a fall lands visibly (demos and
       videos). Off for training: falls end the episode by height/tilt thresholds anyway, and the
       seven extra contacts cost MJX time.
@@ -137,12 +135,12 @@ class SimConfig:
     """
 
     timestep: float = 0.3 / 128
-    iterations: int = 2
+    iterations: int = 1
     ls_iterations: int = 4
     body_contacts: bool = False
     force_limit: float = 5.0
     solver: str = "newton"
-    eulerdamp: bool = True
+    eulerdamp: bool = False
 
     # the value a stored config (policy.json, config.json) that predates a field ran with
     LEGACY_FIELDS: ClassVar[dict] = {"eulerdamp": True}

@@ -592,6 +592,12 @@ def _identity(plan: Plan) -> dict:
     })
 
 
+def _sim_changes(there: scene.SimConfig, here: scene.SimConfig) -> str:
+    """'iterations 2 there, 1 here; ...' for the SimConfig fields that differ."""
+    return "; ".join(f"{f.name} {getattr(there, f.name)!r} there, {getattr(here, f.name)!r} here"
+                     for f in dataclasses.fields(here) if getattr(there, f.name) != getattr(here, f.name))
+
+
 def _with_legacy_fields(identity: dict) -> dict:
     """A stored identity with the sim fields it predates at the values it ran with (SimConfig.LEGACY_FIELDS)."""
     sim = identity.get("env_config", {}).get("sim")
@@ -1195,7 +1201,11 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
                       checkpoint_every=cfg.checkpoint_every, resume=True, max_to_keep=MAX_CHECKPOINTS,
                       time_budget_s=cfg.time_budget_s, init_std=cfg.init_std, init_mean_action=cfg.init_action)
         if cfg.init_from is not None and not resuming:
-            kwargs["init_params"] = load_run(cfg.init_from).params
+            warm = load_run(cfg.init_from)
+            kwargs["init_params"] = warm.params
+            if warm.env_config.sim != plan.env_config.sim:
+                _log(f"note: {cfg.init_from} was trained in other physics ({_sim_changes(warm.env_config.sim, plan.env_config.sim)}); "
+                     "to train in its physics, --set env.sim.FIELD=VALUE")
         if not resuming and (cfg.init_from is not None or cfg.init_std is not None or cfg.init_action is not None):
             start = "a fresh policy" if cfg.init_from is None else f"warm start from {cfg.init_from}"
             if cfg.init_action is not None:

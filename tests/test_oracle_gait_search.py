@@ -90,16 +90,18 @@ def test_stair_climb_only_on_terrains_with_up_steps(policy):
 
 
 def test_committed_step_schedule_crosses_x4(policy):
-    """results/oracle_gait_search/paper_x4.json's step schedule (37 of 41 offsets) from two of them."""
+    """results/oracle_gait_search/paper_x4.json's step schedule from two offsets (33 of 41 in the default physics,
+    37 in the 2 Newton iterations with implicit damping it was found in;
+    benchmarks/results/2026-12-20_oracle_step_schedule_per_offset.jsonl)."""
     best = json.loads(RESULTS.read_text())["results"][0]
     config = EnvConfig(terrain="paper_x4", preprocess=policy.preprocessing)
     model = scene.build_model(X4, config.sim)
     cand = {"cruise": np.array([best["cruise"][n] for n in NAMES]), "climb": np.array([best["climb"][n] for n in NAMES]),
             "near": best["near_m"], "far": best["far_m"], "climb_at": tuple(best["climb_at"])}
     assert best["climb_at"][:3] == [0, 1, 2]
-    result = og.evaluate_candidate(policy, model, config, cand, [0.0, 0.025])
+    result = og.evaluate_candidate(policy, model, config, cand, [0.01, 0.025])
     assert result["crossed"] == 2 and result["climb_steps_per_episode"] == 3  # done before the later climbs
-    two = og.evaluate_candidate(policy, model, config, dict(cand, climb_at=(0, 1)), [0.0, 0.025])
+    two = og.evaluate_candidate(policy, model, config, dict(cand, climb_at=(0, 1)), [0.01, 0.025])
     assert two["crossed"] == 0
 
 
@@ -192,7 +194,7 @@ def test_randomized_robots_multiply_the_episodes_and_are_recorded(tmp_path):
     """--randomize-robot N: each offset in N robots drawn by op3mjx.randomize (the same for every candidate), the
     ranges written to the report; --randomize without it, or a platform range (native: robot only), is refused."""
     out = tmp_path / "robots.json"
-    args = ["--trigger", "step", "--around", str(RESULTS), "--sigma", "0", "--samples", "1", "--offsets=0.0",
+    args = ["--trigger", "step", "--around", str(RESULTS), "--sigma", "0", "--samples", "1", "--offsets=0.01",
             "--out", str(out)]
     assert og.main(args + ["--randomize-robot", "2", "--randomize", "kp_scale=0.5,0.6"]) == 0
     report = json.loads(out.read_text())
@@ -207,15 +209,17 @@ def test_randomized_robots_multiply_the_episodes_and_are_recorded(tmp_path):
 
 
 def test_sim_overrides_reach_the_episodes_and_are_recorded(tmp_path):
-    """--sim: the search runs in that physics (the committed schedule, tuned at 2 Newton iterations, crosses
-    from 1 of its 41 offsets at 1; from offset 0 at 2, see the test above) and the report records it."""
+    """--sim: the search runs in that physics (the committed schedule crosses from offset 0 with 2 Newton
+    iterations and implicit damping, where it was found, and from 1 of 41 offsets with 1 iteration and implicit
+    damping) and the report records it."""
     out = tmp_path / "sim.json"
     args = ["--trigger", "step", "--around", str(RESULTS), "--sigma", "0", "--samples", "1", "--offsets=0.0",
             "--out", str(out)]
-    assert og.main(args + ["--sim", "iterations=1"]) == 0
-    report = json.loads(out.read_text())
-    assert (report["sim"]["iterations"], report["sim"]["eulerdamp"]) == (1, True)
-    assert report["results"][0]["crossed"] == 0
+    for iterations, crossed in ((1, 0), (2, 1)):
+        assert og.main(args + ["--sim", f"iterations={iterations},eulerdamp=1"]) == 0
+        report = json.loads(out.read_text())
+        assert (report["sim"]["iterations"], report["sim"]["eulerdamp"]) == (iterations, True)
+        assert report["results"][0]["crossed"] == crossed, iterations
     for bad in ("iteration=1", "eulerdamp=yes"):
         with pytest.raises(SystemExit):
             og.main(args + ["--sim", bad])

@@ -476,11 +476,14 @@ def test_time_budget_stops_saves_and_resumes_to_the_straight_run(tiny_run, tmp_p
 
 def test_init_from_warm_starts_and_refuses_params_that_do_not_fit(tiny_run, tmp_path, capsys):
     """One update from the tiny run's params stays close to them (a fresh init is far); runs whose networks
-    or observations differ, unfinished dirs and ppo_brax are refused before anything is built."""
+    or observations differ, unfinished dirs and ppo_brax are refused before anything is built. Other physics
+    is allowed (a transfer) and said."""
     out = tmp_path / "warm"
-    proc = _cli(TINY + ["--out", out, "--no-progress", "--init-from", tiny_run, "--time-budget", "0.001"])
+    proc = _cli(TINY + ["--out", out, "--no-progress", "--init-from", tiny_run, "--time-budget", "0.001",
+                        "--set", "env.sim.iterations=2"])
     assert proc.returncode == 0, proc.stdout[-5000:]
     assert "warm start from" in proc.stdout
+    assert "trained in other physics (iterations 1 there, 2 here)" in proc.stdout
     summary = run_io.read_json(out / "summary.json")
     assert summary["init_from"] == str(tiny_run) and summary["env_steps"] == PER_UPDATE
     config = run_io.read_json(out / "config.json")
