@@ -49,6 +49,10 @@ two-terrain schedule ranked in 4 robots keeps flat ground (20/20) but crosses pa
 climb is tuned to one robot: a controller that crosses in randomised robots has to correct the climb from
 what it senses, which is what the RL runs on randomised robots (`op3mjx.train --randomize`) are for.
 
+All of the above ran in the physics before 2026-12-20 (2 Newton iterations, implicit damping; each results
+file records its `sim`). In today's default (1 iteration, eulerdamp off) the paper_x4 step schedule crosses 33
+of 41 start offsets, 37 in the physics it was found in (benchmarks/results/2026-12-20_oracle_step_schedule_per_offset.jsonl).
+
     python -m experiments.oracle_gait_search --terrain paper_x4 --samples 1000 --out /tmp/oracle.json
     python -m experiments.oracle_gait_search --around /tmp/oracle.json --samples 300 --out /tmp/oracle_refined.json
     python -m experiments.oracle_gait_search --trigger step --around results/oracle_gait_search/paper_x4.json \
@@ -59,7 +63,7 @@ what it senses, which is what the RL runs on randomised robots (`op3mjx.train --
         --stair-climb-from results/oracle_gait_search/paper_x4.json --stair-climb-at 2 --sigma 0.08 \
         --terrain flat paper_x4 --samples 300 --out /tmp/aware.json
     python -m experiments.oracle_gait_search --trigger step --around results/oracle_gait_search/paper_x4.json \
-        --sigma 0 --samples 1 --sim iterations=1,eulerdamp=0     # in other physics (SimConfig overrides)
+        --sigma 0 --samples 1 --sim iterations=2,eulerdamp=1     # in the physics it was found in (SimConfig overrides)
     python -m experiments.oracle_gait_search --trigger step --around results/oracle_gait_search/paper_x4.json \
         --keep-climb-at --sigma 0.15 --height-scales 0.75,1,1.25 --samples 150 --out /tmp/heights.json
     python -m experiments.oracle_gait_search --trigger step --around results/oracle_gait_search/paper_x4.json \

@@ -7,9 +7,12 @@ cruising after them crosses in 72% of MJX episodes. This script rolls that sched
 exploration noise in half of the envs), fits the training networks to it (`op3mjx.imitate`), evaluates the
 clone on the held evaluation episodes, and writes a run dir to start PPO from:
 
-    python -m experiments.warm_start --dagger-rounds 1 --out results/warm_start/paper_x4   # ~15 min on 2 CPU cores
+    python -m experiments.warm_start --dagger-rounds 1 --out results/warm_start/paper_x4_iterations1_eulerdamp0
     python -m op3mjx.train --algo ppo --terrain paper_x4 --set env.observe_gait_step=true \\
-        --init-from results/warm_start/paper_x4 --num-envs 4096 --timesteps 3000000 --out runs/ppo_warm
+        --init-from results/warm_start/paper_x4_iterations1_eulerdamp0 --num-envs 4096 --timesteps 3000000 --out runs/ppo_warm
+
+(~4-15 min on 2 CPU cores; `results/warm_start/paper_x4/` is the same made in the physics before 2026-12-20,
+`--sim iterations=2,eulerdamp=1`.)
 
 With several `--terrain` the teacher rolls out `--num-envs` episodes on each and one clone is fitted to all
 of them; a staircase-aware schedule (`results/oracle_gait_search/flat_and_paper_x4.json`) climbs harder on
@@ -66,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--eval-episodes", type=int, default=32, help="held episodes for the clone and teacher (0: none)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--sim", default="", help="physics: SimConfig overrides of the env's default, e.g. "
-                   "iterations=1,eulerdamp=0 (kept in the run dir's env config, so a PPO run from it needs the same)")
+                   "iterations=2,eulerdamp=1 (kept in the run dir's env config; op3mjx.train --init-from says when it trains in other physics)")
     p.add_argument("--out", required=True, help="run dir to write (policy.json, params.msgpack, warm_start.json)")
     args = p.parse_args(argv)
     if args.num_envs < 1 or args.eval_episodes < 0 or args.dagger_rounds < 0:
