@@ -29,7 +29,8 @@ Presets (`PRESETS`; --terrain/--timesteps/--num-envs/--seeds/--eval-episodes/--e
 Resuming: rerun the same command. A finished cell (its summary.json exists) is skipped and its results read
 back; a cell killed mid-training resumes from its last checkpoint (train.run with resume=True); the baseline
 and the figure records are done once. Every file the sweep writes is atomic (tmp + os.replace). An OUT
-folder that holds a different sweep (other settings) is refused; changing only the grid (algos, preprocess,
+folder that holds a different sweep (other settings, the physics `scene.SimConfig` included: a folder
+written before 2026-12-20 ran in the old default) is refused; changing only the grid (algos, preprocess,
 seeds) in the same folder adds cells and reuses the finished ones (summary.csv/.md and the figures then cover
 the latest command's grid). A live sweep holds OUT/.sweep.lock; a second one in the same folder is refused.
 
@@ -69,6 +70,8 @@ from op3mjx import run_io
 FORMAT = "experiments.sweep/1"
 VALID_ALGOS = ("ppo", "trpo", "a2c")  # the study's three (ppo_brax cannot resume exactly)
 CONFIG_FILE, SUMMARY_CSV, SUMMARY_MD, BASELINE_FILE = "config.json", "summary.csv", "summary.md", "baseline.json"
+# the physics of sweeps whose settings predate their "sim" entry: scene.SimConfig's defaults before 2026-12-20
+LEGACY_SIM_CHANGES = {"iterations": 2, "eulerdamp": True}
 CELLS_DIR, RECORDS_DIR, FIGURES_DIR, LOGS_DIR = "cells", "records", "figures", "logs"
 BASELINE_RECORD = "default_gait"
 EVAL_SEED = 2_024_06_01  # = op3mjx.train.EVAL_SEED (held evaluation episodes)
@@ -274,6 +277,7 @@ def resolve_settings(args: argparse.Namespace, preset_name: str) -> tuple[dict, 
         "algo_overrides": {a: [list(kv) for kv in p.algo_overrides.get(a, ())] for a in VALID_ALGOS},
         "record": p.record,
         "scenario": scenario,  # None: the default (op3mjx.scenarios.DEFAULT_SCENARIO), as before --scenario existed
+        "sim": dataclasses.asdict(scene.SimConfig()),  # the physics every cell and the baseline run in
     }
     grid = {"algos": algos, "preprocess": preps, "seeds": list(seeds)}
     return settings, grid, args.jobs or p.jobs
@@ -337,6 +341,9 @@ def check_out_dir(out: Path, settings: dict) -> dict | None:
         raise SweepError(f"{path} is {what} (format {old.get('format') if isinstance(old, dict) else None!r}, "
                          f"expected {FORMAT!r}); use another --out")
     stored = old.get("settings", {})
+    if isinstance(stored, dict) and "sim" not in stored:  # written before settings named the physics
+        from op3mjx import scene
+        stored = {**stored, "sim": {**dataclasses.asdict(scene.SimConfig()), **LEGACY_SIM_CHANGES}}
     diffs = [f"{k}: {stored.get(k)!r} there, {settings.get(k)!r} now" for k in sorted(set(stored) | set(settings))
              if stored.get(k) != settings.get(k)]
     if diffs:

@@ -218,6 +218,12 @@ def test_out_folder_of_another_sweep_is_refused(tmp_path, capsys):
     (out / "config.json").write_text(json.dumps({"format": "op3mjx.train/1", "run_config": {}}))
     assert sweep.main(["--preset", "smoke", "--out", str(out)]) == 2
     assert "op3mjx.train run" in capsys.readouterr().err
+    # a sweep written before the settings named the physics ran in the old default (2 iterations, eulerdamp on)
+    old_physics = {k: v for k, v in settings.items() if k != "sim"}
+    (out / "config.json").write_text(json.dumps({"format": sweep.FORMAT, "settings": old_physics}))
+    assert sweep.main(["--preset", "smoke", "--out", str(out), "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert "holds a different sweep (sim: {" in err and "'iterations': 2" in err and "'iterations': 1" in err
     # the same settings are accepted (dry run: nothing is written)
     (out / "config.json").write_text(json.dumps({"format": sweep.FORMAT, "settings": settings}))
     assert sweep.main(["--preset", "smoke", "--out", str(out), "--dry-run"]) == 0
