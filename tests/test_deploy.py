@@ -567,7 +567,7 @@ CLONE_X4 = REPO / "assets" / "policies" / "clone_paper_x4"
 def test_staircase_clone_in_the_default_physics_crosses_paper_x4_in_native_mujoco():
     """The shipped clone made in today's default physics (1 Newton iteration, eulerdamp off) runs in it, and
     crosses the x4 staircase closed loop in the C engine more often than the warm-started PPO policy of the old
-    physics (107/128 against 93/128 when measured; 14 and 9 of these 16)."""
+    physics (114/128 against 93/128 when measured; 14 and 9 of these 16)."""
     clone = deploy.Policy.load(CLONE_X4)
     assert evaluate.env_config_for(clone).sim == scene.SimConfig()
     assert evaluate.env_config_for(deploy.Policy.load(WARM_POLICY)).sim == scene.SimConfig(iterations=2, eulerdamp=True)
