@@ -576,6 +576,20 @@ def test_staircase_clone_in_the_default_physics_crosses_paper_x4_in_native_mujoc
     assert stairs.success.sum() >= 12 and stairs.distance[stairs.success].min() > 1.2
 
 
+PPO_DAGGER3 = REPO / "assets" / "policies" / "ppo_paper_x4_dagger3"
+
+
+def test_ppo_from_the_dagger_clone_crosses_paper_x4_in_native_mujoco():
+    """The shipped 10 PPO updates from the three-DAgger-round clone, in today's default physics, cross the x4
+    staircase closed loop in the C engine (117/128 when measured; 12 of these 16)."""
+    policy = deploy.Policy.load(PPO_DAGGER3)
+    assert policy.algo == "ppo"
+    assert evaluate.env_config_for(policy).sim == scene.SimConfig()
+    stairs = evaluate.evaluate_mujoco(policy, "paper_x4", episodes=16, seed=1)
+    assert not stairs.nonfinite.any()
+    assert stairs.success.sum() >= 10 and stairs.distance[stairs.success].min() > 1.2
+
+
 CLONE_BOTH = REPO / "assets" / "policies" / "clone_flat_and_paper_x4"
 
 
