@@ -552,42 +552,23 @@ def test_committed_policy_outwalks_the_default_gait_on_paper_x4(zero_policy_dir)
 WARM_POLICY = REPO / "assets" / "policies" / "ppo_paper_x4_warm"
 
 
-def test_warm_started_policy_crosses_paper_x4_in_native_mujoco():
-    """The shipped warm-started PPO policy (trained in MJX) crosses the x4 staircase closed loop in the C
-    engine in a good share of episodes (73% of 128 when measured), where the default gait never does."""
-    trained = evaluate.evaluate_mujoco(deploy.Policy.load(WARM_POLICY), "paper_x4", episodes=16, seed=1)
-    assert not trained.nonfinite.any()
-    assert trained.success.sum() >= 5
-    assert trained.distance[trained.success].min() > 1.2
-
-
-CLONE_X4 = REPO / "assets" / "policies" / "clone_paper_x4"
-
-
-def test_staircase_clone_in_the_default_physics_crosses_paper_x4_in_native_mujoco():
-    """The shipped clone made in today's default physics (1 Newton iteration, eulerdamp off) runs in it, and
-    crosses the x4 staircase closed loop in the C engine more often than the warm-started PPO policy of the old
-    physics (114/128 against 93/128 when measured; 14 and 9 of these 16)."""
-    clone = deploy.Policy.load(CLONE_X4)
-    assert evaluate.env_config_for(clone).sim == scene.SimConfig()
-    assert evaluate.env_config_for(deploy.Policy.load(WARM_POLICY)).sim == scene.SimConfig(iterations=2, eulerdamp=True)
-    stairs = evaluate.evaluate_mujoco(clone, "paper_x4", episodes=16, seed=1)
-    assert not stairs.nonfinite.any()
-    assert stairs.success.sum() >= 12 and stairs.distance[stairs.success].min() > 1.2
-
-
-PPO_DAGGER3 = REPO / "assets" / "policies" / "ppo_paper_x4_dagger3"
-
-
-def test_ppo_from_the_dagger_clone_crosses_paper_x4_in_native_mujoco():
-    """The shipped 10 PPO updates from the three-DAgger-round clone, in today's default physics, cross the x4
-    staircase closed loop in the C engine (117/128 when measured; 12 of these 16)."""
-    policy = deploy.Policy.load(PPO_DAGGER3)
-    assert policy.algo == "ppo"
-    assert evaluate.env_config_for(policy).sim == scene.SimConfig()
+@pytest.mark.parametrize("name, algo, sim, min_crossed", [
+    # PPO warm-started from the one-round clone, physics before 2026-12-20: 93/128 when measured, 9 of these 16
+    ("ppo_paper_x4_warm", "ppo", scene.SimConfig(iterations=2, eulerdamp=True), 5),
+    # the three-DAgger-round clone in today's default physics: 114/128, 14 of these 16
+    ("clone_paper_x4", "imitation", scene.SimConfig(), 12),
+    # 10 PPO updates from that clone: 117/128, 12 of these 16
+    ("ppo_paper_x4_dagger3", "ppo", scene.SimConfig(), 10),
+])
+def test_shipped_staircase_policy_crosses_paper_x4_in_native_mujoco(name, algo, sim, min_crossed):
+    """Each shipped `paper_x4` policy (trained in MJX) runs in the physics it was made in and crosses the x4
+    staircase closed loop in the C engine in a good share of episodes, where the default gait never does."""
+    policy = deploy.Policy.load(REPO / "assets" / "policies" / name)
+    assert policy.algo == algo
+    assert evaluate.env_config_for(policy).sim == sim
     stairs = evaluate.evaluate_mujoco(policy, "paper_x4", episodes=16, seed=1)
     assert not stairs.nonfinite.any()
-    assert stairs.success.sum() >= 10 and stairs.distance[stairs.success].min() > 1.2
+    assert stairs.success.sum() >= min_crossed and stairs.distance[stairs.success].min() > 1.2
 
 
 CLONE_BOTH = REPO / "assets" / "policies" / "clone_flat_and_paper_x4"
