@@ -160,6 +160,11 @@ class RunConfig:
       `gait.POLICY_PARAM_NAMES`; all zeros is the default gait, `algos.base.with_constant_mean`) and learns
       adjustments from there (with init_std, a narrow exploration around it), e.g. at a constant gait found
       by search. Not with init_from or ppo_brax; not part of the run's identity.
+    freeze_normalizer: the observation normaliser stays as the run starts (a warm start's statistics, e.g.
+      a clone's of its teacher's states) instead of taking in every rollout: on-policy rollouts with
+      exploration noise visit other states (falls), and their statistics move the clone's inputs (at 256
+      envs the update alone cost a paper_x4 clone 16 of 128 crossings, results/warm_start/README.md). Part
+      of the run's identity; needs normalize_observations; not ppo_brax.
     """
 
     algo: str
@@ -184,6 +189,7 @@ class RunConfig:
     init_from: str | None = None  # warm start from this finished run dir's params; not ppo_brax
     init_std: float | None = None  # the starting exploration std (pre-tanh); not ppo_brax
     init_action: tuple[float, ...] | None = None  # a fresh policy's constant mean action (zeros: default gait)
+    freeze_normalizer: bool = False  # keep the start's observation normaliser fixed; not ppo_brax
 
 
 @dataclasses.dataclass(frozen=True)
@@ -484,6 +490,12 @@ def validate(config: RunConfig) -> Plan:
             raise RunConfigError(f"--init-std needs one of our training loops ({', '.join(LOOP_ALGOS)}), not {algo}")
         if not isinstance(cfg.init_std, numbers.Real) or not MIN_STD < cfg.init_std < 100:
             raise RunConfigError(f"init_std (--init-std) must be a number in ({MIN_STD}, 100), got {cfg.init_std!r}")
+    if cfg.freeze_normalizer is not False:
+        if cfg.freeze_normalizer is not True:
+            raise RunConfigError(f"freeze_normalizer must be true or false, got {cfg.freeze_normalizer!r}")
+        if algo not in LOOP_ALGOS:
+            raise RunConfigError(f"--freeze-normalizer needs one of our training loops ({', '.join(LOOP_ALGOS)}), "
+                                 f"not {algo}")
     if cfg.init_action is not None:
         names = gait.POLICY_PARAM_NAMES
         if (not isinstance(cfg.init_action, tuple) or len(cfg.init_action) != len(names)
@@ -514,6 +526,8 @@ def validate(config: RunConfig) -> Plan:
 
     net = _apply_overrides(NetworkConfig(), [(k[4:].split(".") if k.startswith("net.") else k.split("."), v)
                                              for k, v in _pairs(cfg.net_overrides, "net_overrides")], "net")
+    if cfg.freeze_normalizer and not net.normalize_observations:
+        raise RunConfigError("--freeze-normalizer needs the observation normaliser (net.normalize_observations=true)")
     try:
         env_config = _resolve_env(cfg)
     except RunConfigError:
@@ -588,7 +602,7 @@ def _identity(plan: Plan) -> dict:
     return run_io.jsonable({
         "algo": c.algo, "preprocess": c.preprocess, "terrain": c.terrain, "num_envs": c.num_envs,
         "seed": c.seed, "episode_steps": c.episode_steps, "algo_config": plan.algo_config,
-        "env_config": plan.env_config, "network": plan.network,
+        "env_config": plan.env_config, "network": plan.network, "freeze_normalizer": c.freeze_normalizer,
     })
 
 
@@ -751,6 +765,8 @@ def to_argv(config: RunConfig) -> list[str]:
         argv += ["--init-from", str(c.init_from)]
     if c.init_std is not None:
         argv += ["--init-std", repr(float(c.init_std))]
+    if c.freeze_normalizer:
+        argv.append("--freeze-normalizer")
     if c.init_action is not None and not any(c.init_action):
         argv.append("--start-at-default-gait")
     elif c.init_action is not None:
@@ -1194,6 +1210,7 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
     kwargs = dict(num_envs=cfg.num_envs, episode_length=cfg.episode_steps, seed=cfg.seed, config=plan.algo_config,
                   network_factory=network_factory(plan.network),
                   normalize_observations=plan.network.normalize_observations, progress_fn=reporter,
+                  **({"freeze_normalizer": True} if cfg.freeze_normalizer else {}),
                   deterministic_eval=True, randomization_fn=randomization_fn(environment))
     if cfg.algo in LOOP_ALGOS:
         kwargs.update(num_evals=cfg.num_evals, run_evals=cfg.train_eval_envs > 0,
@@ -1346,6 +1363,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init-std", type=float, default=None, metavar="STD",
                    help="start exploring with this pre-tanh action std in every state, from a fresh init or "
                         "--init-from (default: the warm start's own, a fresh init's ~0.69); not for ppo_brax")
+    p.add_argument("--freeze-normalizer", action="store_true",
+                   help="keep the starting observation normaliser (a warm start's) instead of updating it on "
+                        "the rollouts; for fine-tuning a clone; not for ppo_brax")
     start = p.add_mutually_exclusive_group()
     start.add_argument("--start-at-default-gait", action="store_true",
                        help="a fresh policy starts at mean action 0 in every state (the default gait) and learns "
@@ -1380,6 +1400,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
                      checkpoint_every=args.checkpoint_every, num_evals=args.num_evals,
                      train_eval_envs=args.train_eval_envs, eval_seed=args.eval_seed, randomize=args.randomize,
                      time_budget_s=args.time_budget, init_from=args.init_from, init_std=args.init_std,
+                     freeze_normalizer=args.freeze_normalizer,
                      init_action=(0.0,) * len(gait.POLICY_PARAM_NAMES) if args.start_at_default_gait
                      else args.start_at_action)
 

@@ -291,6 +291,23 @@ def test_warm_start_continues_from_the_given_params():
         probe.train_probe("ppo", per_update, init_params=(trained[0], trained[2], trained[2]))
 
 
+def test_freeze_normalizer_keeps_the_warm_starts_statistics():
+    """freeze_normalizer: after two updates from trained params the normaliser is the given one, exactly,
+    while the policy still learns; without it the same run takes the rollouts' observations in."""
+    cfg = ALGORITHMS["ppo"].config_cls(**probe.PROBE_HPARAMS["ppo"])
+    per_update = probe.PROBE_COMMON["num_envs"] * cfg.unroll_length
+    _, trained, _ = probe.train_probe("ppo", per_update, num_evals=1)
+    _, frozen, _ = probe.train_probe("ppo", 2 * per_update, num_evals=1, init_params=trained,
+                                     freeze_normalizer=True)
+    _, moving, _ = probe.train_probe("ppo", 2 * per_update, num_evals=1, init_params=trained)
+    for got, want in zip(jax.tree_util.tree_leaves(frozen[0]), jax.tree_util.tree_leaves(trained[0])):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    assert not np.allclose(np.asarray(moving[0].mean), np.asarray(trained[0].mean))
+    moved = [float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+             for a, b in zip(jax.tree_util.tree_leaves(frozen[1]), jax.tree_util.tree_leaves(trained[1]))]
+    assert max(moved) > 1e-4  # the policy is trained all the same
+
+
 def test_init_std_sets_the_starting_exploration_std():
     """init_std: the fresh policy (and a warm start) explores with that pre-tanh std in every state, with the
     fresh init's means; init_mean_action: the fresh policy's mean action (after the tanh) is that constant

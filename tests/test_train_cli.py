@@ -529,6 +529,25 @@ def test_anchor_kl_cost_keeps_the_warm_start_in_the_checkpoint_and_logs_its_kl(t
     assert len(kl) == 1 and 0.0 < kl[0] < 0.5, kl
 
 
+def test_freeze_normalizer_flag_is_checked_and_kept(tmp_path, capsys):
+    """--freeze-normalizer: refused with ppo_brax and without a normaliser (before anything is built), kept by
+    to_argv and in the run's identity (a resume must keep it)."""
+    for extra, message in ((["--freeze-normalizer", "--algo", "ppo_brax"], r"--freeze-normalizer needs one of our"),
+                           (["--freeze-normalizer", "--set", "net.normalize_observations=false"],
+                            r"needs the observation normaliser")):
+        rc = train.main([str(x) for x in TINY + ["--out", tmp_path / "refused", *extra]])
+        err = capsys.readouterr().err
+        assert rc == 2 and re.search(message, err), err
+    assert not (tmp_path / "refused").exists()
+    args = train.build_parser().parse_args([str(x) for x in TINY + ["--out", tmp_path / "a", "--freeze-normalizer"]])
+    cfg = train.config_from_args(args)
+    assert cfg.freeze_normalizer and "--freeze-normalizer" in train.to_argv(cfg)
+    plain = train.config_from_args(train.build_parser().parse_args([str(x) for x in TINY + ["--out", tmp_path / "a"]]))
+    assert "--freeze-normalizer" not in train.to_argv(plain)
+    assert train._identity(train.validate(cfg))["freeze_normalizer"] is True
+    assert train._identity(train.validate(plain))["freeze_normalizer"] is False
+
+
 def test_init_std_sets_the_warm_start_exploration_std(tiny_run, tmp_path, capsys):
     """--init-std: brax's tanh-normal of the warm start has that std in every state, the same means and the
     same value network; out of range, or with ppo_brax, it is refused."""

@@ -152,9 +152,10 @@ def rollout(env, env_state, policy, key, unroll_length: int):
 
 
 def training_step(algorithm: base.Algorithm, config: Any, env, networks,
-                  make_policy, normalize_observations: bool,
+                  make_policy, update_normalizer: bool,
                   carry: Tuple[TrainState, State]):
-    """One rollout + one update (inside ``pmap`` over ``AXIS``)."""
+    """One rollout + one update (inside ``pmap`` over ``AXIS``); the
+    normaliser takes in the rollout's observations if ``update_normalizer``."""
     ts, env_state = carry
     key, key_roll, key_update = jax.random.split(ts.key, 3)
     key_roll = jax.random.fold_in(key_roll, jax.lax.axis_index(AXIS))
@@ -163,7 +164,7 @@ def training_step(algorithm: base.Algorithm, config: Any, env, networks,
     env_state, data, stats = rollout(env, env_state, policy, key_roll,
                                      config.unroll_length)
     normalizer_params = ts.normalizer_params
-    if normalize_observations:  # before the update, like brax ppo
+    if update_normalizer:  # before the update, like brax ppo
         normalizer_params = running_statistics.update(
             normalizer_params, data.observation, pmap_axis_name=AXIS)
     params, opt_state, metrics = algorithm.update(
@@ -303,6 +304,7 @@ def train(
     config: Optional[Any] = None,
     network_factory: Callable[..., ppo_networks.PPONetworks] = ppo_networks.make_ppo_networks,
     normalize_observations: bool = True,
+    freeze_normalizer: bool = False,
     action_repeat: int = 1,
     randomization_fn: Optional[Callable] = None,
     wrap_env_fn: Optional[Callable[..., Any]] = None,
@@ -338,6 +340,8 @@ def train(
       network_factory: ``(obs_size, action_size, preprocess_observations_fn)
         -> PPONetworks`` (brax's ``make_ppo_networks`` or a partial of it).
       normalize_observations: brax running mean/std normaliser.
+      freeze_normalizer: keep the starting normaliser (a warm start's
+        statistics) instead of updating it on every rollout.
       randomization_fn: ``(sys, rng) -> (sys_v, in_axes)`` as in brax.
       wrap_env_fn: replaces ``wrap_for_training``; must keep
         ``FinalObsWrapper`` (``state.info['final_obs']``).
@@ -475,7 +479,8 @@ def train(
                 action_repeat, randomization_fn, num_eval_envs,
                 deterministic_eval, key_eval)
         step_fn = functools.partial(training_step, algorithm, config, env,
-                                    networks, make_policy, normalize_observations)
+                                    networks, make_policy,
+                                    normalize_observations and not freeze_normalizer)
         ts_host, metrics = _host_loop(
             step_fn, devices, ts_host, env_host, total_updates, steps_per_update,
             num_evals, checkpoint_every, checkpointer, meta, evaluator,
