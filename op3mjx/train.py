@@ -163,7 +163,8 @@ class RunConfig:
     freeze_normalizer: the observation normaliser stays as the run starts (a warm start's statistics, e.g.
       a clone's of its teacher's states) instead of taking in every rollout: on-policy rollouts with
       exploration noise visit other states (falls), and their statistics move the clone's inputs (at 256
-      envs the update alone cost a paper_x4 clone 16 of 128 crossings, results/warm_start/README.md). Part
+      envs the update alone cost a paper_x4 clone 16 of 128 crossings,
+      results/warm_start/paper_x4_dagger3_ppo256_cpu/README.md). Part
       of the run's identity; needs normalize_observations; not ppo_brax.
     """
 
@@ -1210,13 +1211,13 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
     kwargs = dict(num_envs=cfg.num_envs, episode_length=cfg.episode_steps, seed=cfg.seed, config=plan.algo_config,
                   network_factory=network_factory(plan.network),
                   normalize_observations=plan.network.normalize_observations, progress_fn=reporter,
-                  **({"freeze_normalizer": True} if cfg.freeze_normalizer else {}),
                   deterministic_eval=True, randomization_fn=randomization_fn(environment))
     if cfg.algo in LOOP_ALGOS:
         kwargs.update(num_evals=cfg.num_evals, run_evals=cfg.train_eval_envs > 0,
                       num_eval_envs=max(cfg.train_eval_envs, 1), checkpoint_dir=str(out / CHECKPOINT_SUBDIR),
                       checkpoint_every=cfg.checkpoint_every, resume=True, max_to_keep=MAX_CHECKPOINTS,
-                      time_budget_s=cfg.time_budget_s, init_std=cfg.init_std, init_mean_action=cfg.init_action)
+                      time_budget_s=cfg.time_budget_s, init_std=cfg.init_std, init_mean_action=cfg.init_action,
+                      freeze_normalizer=cfg.freeze_normalizer)
         if cfg.init_from is not None and not resuming:
             warm = load_run(cfg.init_from)
             kwargs["init_params"] = warm.params
