@@ -120,6 +120,23 @@ def test_update_is_clipped_rmsprop_with_defaults():
         params = ours
 
 
+@pytest.mark.parametrize("initial_scale", [0.0, 1.0])
+def test_first_rmsprop_step_follows_the_initial_mean_square(initial_scale):
+    """step_1 = -lr g / sqrt(s decay + (1 - decay) g^2 + eps): s = 0 moves every parameter whose gradient
+    is well above sqrt(eps / (1 - decay)) ~ 0.03 by about lr / sqrt(1 - decay) = 10 lr, s = 1 (TF1 /
+    baselines) by at most lr g / sqrt(decay)."""
+    cfg = a2c.A2CConfig(rms_initial_scale=initial_scale, max_grad_norm=None)
+    g = jnp.array([1e-3, 0.1, 1.0])
+    tx = a2c.make_optimizer(cfg)
+    step, _ = tx.update(g, tx.init(jnp.zeros(3)))
+    expected = -7e-4 * g / np.sqrt(initial_scale * 0.99 + 0.01 * np.asarray(g) ** 2 + 1e-5)
+    np.testing.assert_allclose(step, expected, rtol=1e-5)
+    if initial_scale == 0.0:
+        assert np.all(np.abs(step[1:]) > 6e-3)
+    else:
+        assert np.all(np.abs(step) <= 7e-4 * np.asarray(g) / np.sqrt(0.99))
+
+
 def test_a2c_config_validation():
     from op3mjx.algos import base
     with pytest.raises(TypeError, match="unknown"):
@@ -128,3 +145,5 @@ def test_a2c_config_validation():
         a2c.validate(a2c.A2CConfig(gae_lambda=1.5), 4, 5)
     with pytest.raises(ValueError, match="learning_rate"):
         a2c.validate(a2c.A2CConfig(learning_rate=0.0), 4, 5)
+    with pytest.raises(ValueError, match="rms_initial_scale"):
+        a2c.validate(a2c.A2CConfig(rms_initial_scale=-1.0), 4, 5)

@@ -17,7 +17,12 @@ The value coefficient multiplies the plain squared error (the common A2C
 convention; 0.5 * MSE).  Bootstrap values V(s'_t) are stop-gradient.
 
 Optimiser: ``clip_by_global_norm(0.5)`` then RMSprop(lr 7e-4, decay 0.99,
-eps 1e-5; optax puts eps inside the sqrt, as TF/baselines' A2C does).
+eps 1e-5; optax puts eps inside the sqrt, as TF/baselines' A2C does).  The
+mean-square estimate starts at ``rms_initial_scale``: 0 (optax's and
+PyTorch's convention, the default) makes the first step of every parameter
+whose gradient is above ~sqrt(eps / (1 - decay)) about ``lr / sqrt(1 - decay)``
+= 10 x lr; 1 is TF1's ``RMSPropOptimizer`` (the one baselines' A2C used),
+whose first steps are at most lr x gradient / sqrt(decay).
 Gradients are ``pmean``-ed over devices.
 """
 
@@ -41,6 +46,7 @@ class A2CConfig:
     learning_rate: float = 7e-4
     rms_decay: float = 0.99  # RMSprop alpha
     rms_eps: float = 1e-5
+    rms_initial_scale: float = 0.0  # RMSprop's mean-square start (1.0: TF1 / baselines)
     vf_loss_coefficient: float = 0.5
     entropy_cost: float = 0.01
     max_grad_norm: Optional[float] = 0.5
@@ -53,7 +59,8 @@ class A2CConfig:
 
 def make_optimizer(config: A2CConfig) -> optax.GradientTransformation:
     opt = optax.rmsprop(learning_rate=config.learning_rate,
-                        decay=config.rms_decay, eps=config.rms_eps)
+                        decay=config.rms_decay, eps=config.rms_eps,
+                        initial_scale=config.rms_initial_scale)
     if config.max_grad_norm is not None:
         opt = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), opt)
     return opt
@@ -118,7 +125,8 @@ def validate(config: A2CConfig, envs_per_device: int, unroll_length: int):
                              discounting=config.discounting,
                              gae_lambda=config.gae_lambda)
     base.check_nonnegative(entropy_cost=config.entropy_cost,
-                           vf_loss_coefficient=config.vf_loss_coefficient)
+                           vf_loss_coefficient=config.vf_loss_coefficient,
+                           rms_initial_scale=config.rms_initial_scale)
     if config.max_grad_norm is not None:
         base.check_positive(max_grad_norm=config.max_grad_norm)
 
