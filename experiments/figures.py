@@ -37,7 +37,6 @@ from op3mjx import run_io  # noqa: E402
 DT = 0.3 / 128  # s between accelerometer samples (one physics step)
 STEP_S = 0.3  # s per gait step (one RL step)
 PREP_COLOURS = {"raw": "tab:blue", "wavelet": "tab:orange", "fuzzy_a": "tab:green", "fuzzy_b": "tab:red"}
-ALGO_COLOURS = {"ppo": "tab:purple", "trpo": "tab:brown", "a2c": "tab:cyan"}
 # POLICY_PARAM_NAMES order (op3mjx.gait): label, SI -> plotted factor, unit
 GAIT_PARAMS = (
     ("swing_right_left", "swing scale: lateral sway", 1e3, "mm"),

@@ -75,7 +75,6 @@ LEGACY_SIM_CHANGES = {"iterations": 2, "eulerdamp": True}
 CELLS_DIR, RECORDS_DIR, FIGURES_DIR, LOGS_DIR = "cells", "records", "figures", "logs"
 BASELINE_RECORD = "default_gait"
 EVAL_SEED = 2_024_06_01  # = op3mjx.train.EVAL_SEED (held evaluation episodes)
-RECORD_MODES = ("all", "one_per_preprocess")
 
 
 class SweepError(ValueError):

@@ -47,7 +47,6 @@ NUMERIC_COLUMNS = tuple(c for c in SUMMARY_COLUMNS if c not in ("algo", "preproc
 EXTRA_COLUMNS = (("success_rate", "Success rate", 2), ("mean_return", "Mean return", 2),
                  ("mean_distance_m", "Distance (m)", 3), ("training_time_s", "Training time (s)", 0))
 CONFIDENCE = 0.95
-VERDICTS = ("reproduced", "not reproduced", "inconclusive")
 
 
 # ------------------------------------------------------------------------------------------- csv ---

@@ -395,11 +395,6 @@ class Policy:
         return cls(spec, weights, directory)
 
     # ----- timing helpers -----
-    @property
-    def step_start_phases(self) -> tuple[float, float]:
-        """Phases (s) at which gait steps start: the swing apexes P1 = T/4 and P3 = 3T/4."""
-        return (self.period_time / 4.0, 3.0 * self.period_time / 4.0)
-
     def swing_flag_for_phase(self, phase: float) -> float:
         """+1 if a step starting at `phase` (s, in [0, T)) starts in the first half (P1), else -1."""
         return 1.0 if math.fmod(phase, self.period_time) < 0.5 * self.period_time else -1.0

@@ -49,7 +49,6 @@ from op3mjx import deploy, gait, preprocess, run_io, scenarios, scene
 from op3mjx.env import WINDOW, EnvConfig, RewardConfig, observation_size
 from op3mjx.randomize import RandomizationConfig
 
-DEFAULT_HIDDEN_SIZES = (32, 32, 32, 32)  # brax make_ppo_networks' policy default
 DEFAULT_ACTIVATION = "swish"             # brax make_ppo_networks' default (linen.swish)
 PARAMS_FILES = ("params.pkl", "params")
 _GAIT_UNITS = {

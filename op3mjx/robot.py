@@ -48,4 +48,3 @@ CALF_LENGTH = 0.110
 ANKLE_TO_SOLE = 0.0305
 LEG_LENGTH = THIGH_LENGTH + CALF_LENGTH + ANKLE_TO_SOLE  # 0.25065, hip centre to sole
 
-CONTROL_DT = 0.008  # s, the walking module's control cycle (125 Hz)

@@ -38,7 +38,6 @@ from op3mjx import run_io, scenarios, scene
 HELDOUT_PERMUTATIONS = 2
 HELDOUT_SCALES = (0.5, 1.5)
 BACKENDS = ("mjx", "mujoco")
-METRICS = ("success_rate", "no_fall_rate", "mean_distance_m", "acc_std_x", "acc_std_y", "acc_std_z")
 
 
 @dataclasses.dataclass

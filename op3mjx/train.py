@@ -1086,7 +1086,6 @@ class _Reporter:
         self.start_env_steps, self.t0 = start_env_steps, t0
         self.calls: list[tuple[float, int]] = []  # (time, env steps) of reports after training started
         self.last_env_steps = start_env_steps
-        self.last_metrics: dict = {}
         self.tb = SummaryWriter(logdir=str(out / TB_DIR), purge_step=tb_purge_step, flush_secs=30)
         self.bar = None
         if progress:
@@ -1115,7 +1114,6 @@ class _Reporter:
             if row.get(k) is not None:
                 self.tb.add_scalar(f"run/{k}", row[k], env_steps)
         self.tb.flush()
-        self.last_metrics = dict(metrics)
         if self.bar is not None:
             self.bar.update(max(env_steps - self.last_env_steps, 0))
             ret = row.get("episode_return")

@@ -15,8 +15,6 @@ resets only ``pipeline_state`` and ``obs`` (not ``info``).
   ``goal_bonus``; the training wrapper *truncates* at ``episode_length``.
   Obs = ``[g - p, p]``.  Random policy over 20 steps: return ~ -20;
   good policy: ~ -2.
-* ``GaussianBandit`` (obs 1 zero, act dim): one-step episodes (done=1 every
-  step), reward ``-|a - target|^2``.
 """
 
 from __future__ import annotations
@@ -72,37 +70,6 @@ class PointMass(Env):
     @property
     def observation_size(self) -> int:
         return 2 * self._dim
-
-    @property
-    def action_size(self) -> int:
-        return self._dim
-
-    @property
-    def backend(self) -> str:
-        return "jax"
-
-
-class GaussianBandit(Env):
-    """One-step bandit: reward = -|a - target|^2, every step terminates."""
-
-    def __init__(self, dim: int = 1, target: float = 0.5):
-        self._dim = int(dim)
-        self._target = float(target)
-
-    def reset(self, rng: jax.Array) -> State:
-        zero = jnp.zeros(())
-        return State(pipeline_state=None, obs=jnp.zeros((1,)), reward=zero,
-                     done=zero, metrics={"sq_error": zero}, info={"rng": rng})
-
-    def step(self, state: State, action: jax.Array) -> State:
-        err = jnp.sum(jnp.square(action - self._target))
-        metrics = dict(state.metrics)
-        metrics.update(sq_error=err)
-        return state.replace(reward=-err, done=jnp.ones(()), metrics=metrics)
-
-    @property
-    def observation_size(self) -> int:
-        return 1
 
     @property
     def action_size(self) -> int:
