@@ -394,7 +394,7 @@ class Policy:
         weights = _read_weights(directory / wfile, sha)
         return cls(spec, weights, directory)
 
-    # ----- timing helpers -----
+    # ----- timing helper -----
     def swing_flag_for_phase(self, phase: float) -> float:
         """+1 if a step starting at `phase` (s, in [0, T)) starts in the first half (P1), else -1."""
         return 1.0 if math.fmod(phase, self.period_time) < 0.5 * self.period_time else -1.0

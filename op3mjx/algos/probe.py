@@ -1,6 +1,6 @@
-"""Tiny pure-jnp probe environments (brax ``Env`` subclasses) for the RL code.
+"""A tiny pure-jnp probe environment (a brax ``Env`` subclass) for the RL code.
 
-They stand in for the OP3 env while building/testing the algorithms: same
+It stands in for the OP3 env while building/testing the algorithms: same
 interface (un-batched ``reset(rng)`` / ``step(state, action)``, actions in
 [-1, 1]^A, ``state.metrics`` with per-step reward terms, ``state.info['rng']``),
 so ``brax.envs.training.wrap`` applies unchanged.  The dynamic state lives in
