@@ -93,7 +93,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from op3mjx import deploy, evaluate, gait, randomize, rollout, scene, train
+from op3mjx import deploy, evaluate, gait, randomize, rollout, run_config, scene
 from op3mjx.env import EnvConfig, OP3Env
 
 POLICY_DIR = Path(__file__).resolve().parent.parent / "assets" / "policies" / "ppo_paper_x4"  # gait mapping only
@@ -325,7 +325,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mjx-check", metavar="JSON", help="instead of searching: run this file's step schedule "
                    "(its step_schedule, else its best result with climb_at) in the MJX env")
     p.add_argument("--mjx-episodes", type=int, default=32, help="with --mjx-check: episodes")
-    p.add_argument("--eval-seed", type=int, default=train.EVAL_SEED, help="with --mjx-check: the start offsets' seed "
+    p.add_argument("--eval-seed", type=int, default=run_config.EVAL_SEED, help="with --mjx-check: the start offsets' seed "
                    "(default: op3mjx.train's final evaluation)")
     args = p.parse_args(argv)
     if args.samples < 1 or args.mjx_episodes < 1:

@@ -74,7 +74,6 @@ CONFIG_FILE, SUMMARY_CSV, SUMMARY_MD, BASELINE_FILE = "config.json", "summary.cs
 LEGACY_SIM_CHANGES = {"iterations": 2, "eulerdamp": True}
 CELLS_DIR, RECORDS_DIR, FIGURES_DIR, LOGS_DIR = "cells", "records", "figures", "logs"
 BASELINE_RECORD = "default_gait"
-EVAL_SEED = 2_024_06_01  # = op3mjx.train.EVAL_SEED (held evaluation episodes)
 
 
 class SweepError(ValueError):
@@ -95,7 +94,7 @@ class Preset:
     eval_episodes: int
     num_evals: int  # progress points (metrics.csv rows) over training
     checkpoint_every: int | None  # updates
-    algo_overrides: dict[str, tuple[tuple[str, Any], ...]]  # per algorithm, train.RunConfig.algo_overrides
+    algo_overrides: dict[str, tuple[tuple[str, Any], ...]]  # per algorithm, op3mjx.run_config.RunConfig.algo_overrides
     record: str  # which cells get per-step records for the figures: "all" (first seed of every
     # algorithm x preprocessing) or "one_per_preprocess" (first seed of one algorithm, PPO if swept)
     jobs: int  # cells run at a time (processes; >1 only sensible on CPU, where compiles are single-threaded)
@@ -221,7 +220,7 @@ class Cell:
     algo: str
     preprocess: str
     seed: int
-    run_config: Any  # op3mjx.train.RunConfig
+    run_config: Any  # op3mjx.run_config.RunConfig
     record: bool  # writes records/<name>.npz for the figures
 
     @property
@@ -283,8 +282,8 @@ def resolve_settings(args: argparse.Namespace, preset_name: str) -> tuple[dict, 
 
 
 def _train_eval_seed() -> int:
-    from op3mjx import train  # imports jax (after configure_jax_environment); initialises nothing
-    return int(getattr(train, "EVAL_SEED", EVAL_SEED))
+    from op3mjx.run_config import EVAL_SEED  # imports jax (after configure_jax_environment); initialises nothing
+    return EVAL_SEED
 
 
 def _record_cells(settings: dict, grid: dict) -> set[tuple[str, str]]:
@@ -299,13 +298,13 @@ def make_plan(args: argparse.Namespace, preset_name: str) -> Plan:
     settings, grid, jobs = resolve_settings(args, preset_name)
     out = Path(args.out or os.path.join("results", f"sweep_{preset_name}"))
     check_out_dir(out, settings)
-    from op3mjx import train
+    from op3mjx.run_config import RunConfig, validate
     record = _record_cells(settings, grid)
     cells = []
     for algo in grid["algos"]:
         for prep in grid["preprocess"]:
             for seed in grid["seeds"]:
-                cfg = train.RunConfig(
+                cfg = RunConfig(
                     algo=algo, preprocess=prep, terrain=settings["terrain"], num_envs=settings["num_envs"],
                     timesteps=settings["timesteps"], seed=seed,
                     out_dir=str(out / CELLS_DIR / cell_name(algo, prep, seed)), resume=True,
@@ -315,7 +314,7 @@ def make_plan(args: argparse.Namespace, preset_name: str) -> Plan:
                     checkpoint_every=settings["checkpoint_every"], num_evals=settings["num_evals"],
                     eval_seed=settings["eval_seed"])
                 try:
-                    train.validate(cfg)  # all of train.run's input checks, nothing built
+                    validate(cfg)  # all of train.run's input checks, nothing built
                 except ValueError as e:
                     raise SweepError(f"cell {cell_name(algo, prep, seed)}: {e}") from e
                 cells.append(Cell(algo, prep, seed, cfg, (algo, prep, seed) in record))
@@ -391,15 +390,16 @@ def record_done(path_json: Path) -> bool:
 def run_baseline(out: Path, run_config, eval_episodes: int, eval_seed: int) -> dict:
     """The default gait (action 0) on the held episodes; writes records/default_gait.* and baseline.json.
 
-    run_config: a cell's train.RunConfig (raw preprocessing): its env, and its policy network with zeroed
+    run_config: a cell's op3mjx.run_config.RunConfig (raw preprocessing): its env, and its policy network with zeroed
     weights as the policy, so the evaluation is the same compiled program as that cell's own."""
     from op3mjx import env as env_lib
-    from op3mjx import rollout, train
+    from op3mjx import networks, rollout
+    from op3mjx.run_config import validate
     t0 = time.time()
-    plan = train.validate(run_config)
+    plan = validate(run_config)
     env_config = plan.env_config
     env = env_lib.OP3Env(env_config)
-    policy, params = train.default_gait_policy(plan.network, int(env.observation_size), int(env.action_size))
+    policy, params = networks.default_gait_policy(plan.network, int(env.observation_size), int(env.action_size))
     result = rollout.evaluate(env, policy, num_episodes=eval_episodes, seed=eval_seed, record_episodes=1,
                               params=params)
     rec = out / RECORDS_DIR / f"{BASELINE_RECORD}.npz"
@@ -432,8 +432,8 @@ def run_cell(cell: Cell, out: Path, progress: bool) -> dict:
             eval_summary = read_cell_summary(run_dir)["eval"]
         else:  # a run dir from before train.run kept its record: evaluate again, with the record
             from op3mjx import env as env_lib
-            from op3mjx import rollout
-            policy, env_config = train.load_policy(run_dir)
+            from op3mjx import networks, rollout
+            policy, env_config = networks.load_policy(run_dir)
             result = rollout.evaluate(env_lib.OP3Env(env_config), policy, num_episodes=cfg.eval_episodes,
                                       seed=cfg.eval_seed, record_episodes=1)
             run_io.atomic_write_bytes(rec_json.with_suffix(".npz"), result.episode_record_npz())
@@ -551,8 +551,8 @@ class _Progress:
         self.done = 0
         self.running: dict[str, tuple[Cell | None, float]] = {}
         self.durations: list[float] = []
-        from op3mjx import train
-        self.planned = {c.name: train.validate(c.run_config).planned_env_steps for c in plan.cells}
+        from op3mjx.run_config import validate
+        self.planned = {c.name: validate(c.run_config).planned_env_steps for c in plan.cells}
 
     def index(self, cell: Cell) -> int:
         return self.plan.cells.index(cell) + 1
@@ -812,9 +812,9 @@ def main(argv: list[str] | None = None) -> int:
         _log(f"removed {p}, left by a killed writer")
     try:
         config = write_config(plan, argv, env_vars)
-        from op3mjx import train
+        from op3mjx.run_config import validate
         raw_cfg = dataclasses.replace(plan.cells[0].run_config, preprocess="raw")
-        train.validate(raw_cfg)  # bad settings fail here, before any worker starts
+        validate(raw_cfg)  # bad settings fail here, before any worker starts
         failures = execute(plan, config, raw_cfg)  # the baseline: the cells' env and network, weights zeroed
         rows = write_summaries(plan, config)
         figures = []

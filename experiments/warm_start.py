@@ -37,7 +37,7 @@ import jax
 from brax.training.agents.ppo import networks as ppo_networks
 
 from experiments import oracle_gait_search
-from op3mjx import deploy, env as env_lib, imitate, rollout, scene, train
+from op3mjx import deploy, env as env_lib, imitate, networks, rollout, run_config, scene
 from op3mjx.preprocess import PREPROCESSINGS
 
 REPO = Path(__file__).resolve().parent.parent
@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         sim = scene.sim_config_from_overrides(args.sim)
     except ValueError as err:
         p.error(f"--sim: {err}")
-    network = train.NetworkConfig()
+    network = networks.NetworkConfig()
     terrains = list(dict.fromkeys(args.terrain))
     configs = [env_lib.EnvConfig(terrain=t, preprocess=args.preprocess, observe_gait_step=True, sim=sim)
                for t in terrains]
@@ -89,8 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError, KeyError, IndexError, TypeError) as err:
         sys.exit(f"warm_start: --schedule {args.schedule}: {err}")
     envs = [env_lib.OP3Env(c) for c in configs]
-    make_policy = train.deterministic_policy(ppo_networks.make_inference_fn(
-        train.build_networks(network, envs[0].observation_size, envs[0].action_size)))
+    make_policy = networks.deterministic_policy(ppo_networks.make_inference_fn(
+        networks.build_networks(network, envs[0].observation_size, envs[0].action_size)))
     t0, demos, behaviour, rounds = time.time(), None, None, []
     for k in range(1 + args.dagger_rounds):  # round 0 follows the teacher, later ones the last clone
         for terrain, env, teacher in zip(terrains, envs, teachers):
@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     for terrain, env, teacher in evaluated:
         for name, policy, kw in (("clone", make_policy, {"params": (params[0], params[1])}),
                                  ("teacher", teacher, {})):
-            result = rollout.evaluate(env, policy, num_episodes=args.eval_episodes, seed=train.EVAL_SEED, **kw)
+            result = rollout.evaluate(env, policy, num_episodes=args.eval_episodes, seed=run_config.EVAL_SEED, **kw)
             key = name if len(terrains) == 1 else f"{name}_{terrain}"
             evaluation[key] = result.summary()
             print(f"{key}: success {evaluation[key]['success_rate']:.3f}, distance "
@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
             "noise_std": args.noise_std, "noisy_fraction": args.noisy_fraction, "init_std": args.init_std,
             "epochs": args.epochs, "learning_rate": args.learning_rate, "discount": args.discount,
             "dagger_rounds": args.dagger_rounds, "sim": dataclasses.asdict(sim),
-            "samples": len(demos.obs), "rounds": rounds, "fit": fit, "seconds": time.time() - t0, "eval_seed": train.EVAL_SEED,
+            "samples": len(demos.obs), "rounds": rounds, "fit": fit, "seconds": time.time() - t0, "eval_seed": run_config.EVAL_SEED,
             "evaluation": evaluation, "device": str(jax.devices()[0])}
     out = imitate.write_warm_start(args.out, params, network, configs[0], info)
     print(f"wrote {out}")

@@ -399,14 +399,14 @@ def training_randomization(policy: deploy.Policy, overrides: Sequence[str] = ())
 def randomization_with(stored: RandomizationConfig | None, overrides: Sequence[str] = ()) -> RandomizationConfig:
     """`stored` (None: `op3mjx.randomize`'s defaults) with `overrides` ("field=value", as train's
     `--set env.randomization.<field>=value`) applied. ValueError on an unknown field or bad value."""
-    from op3mjx import train  # its `convert` parses command-line values by type
+    from op3mjx import typed_config  # its `convert` parses command-line values by type
     base, hints = stored or RandomizationConfig(), typing.get_type_hints(RandomizationConfig)
     changes = {}
     for item in overrides:
         name, sep, value = item.partition("=")
         if not sep or name not in hints:
             raise ValueError(f"--randomize takes FIELD=VALUE with FIELD one of {', '.join(hints)}; got {item!r}")
-        changes[name] = train.convert(value, hints[name], f"randomization.{name}")  # a ValueError if bad
+        changes[name] = typed_config.convert(value, hints[name], f"randomization.{name}")  # a ValueError if bad
     return dataclasses.replace(base, **changes)
 
 
@@ -424,10 +424,10 @@ def evaluate_mjx(policy: deploy.Policy, terrain: str, episodes: int = 1, seed: i
     env = OP3Env(config)
     if env.observation_size != policy.obs_size:
         raise ValueError(f"env observation size {env.observation_size} != policy's {policy.obs_size}")
-    from op3mjx import train  # the model randomiser of the env's config, as training builds it
+    from op3mjx import brax_env  # the model randomiser of the env's config, as training builds it
     return mjx_evaluate(env, jax_policy_fn(policy, stochastic), num_episodes=episodes, seed=seed,
                         record_episodes=record_episodes, num_steps=num_steps,
-                        randomization_fn=train.randomization_fn(env))
+                        randomization_fn=brax_env.randomization_fn(env))
 
 
 # ----- CLI -----

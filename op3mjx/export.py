@@ -16,7 +16,7 @@ kernels/biases `hidden_<i>/kernel`, `hidden_<i>/bias` and the normaliser's `norm
 scale; the deterministic action is tanh(loc)).
 
 RUN_DIR: either the documented layout below (used when RUN_DIR/params.pkl exists), or an op3mjx.train run
-dir, read with `op3mjx.train.load_run(RUN_DIR)` (policy.json with env_config + network, params.msgpack).
+dir, read with `op3mjx.networks.load_run(RUN_DIR)` (policy.json with env_config + network, params.msgpack).
 In both, RUN_DIR/policy_check.npz (observations + the trained policy's deterministic actions), when
 present, must be reproduced by the exported NumPy policy. The documented layout:
     RUN_DIR/config.json   {"algo": "ppo", "env": {EnvConfig fields, as `env_config_to_dict` writes},
@@ -436,36 +436,18 @@ def _first(mapping: Mapping, *keys, default=None):
     return default
 
 
-def _from_train_module(run_dir: Path) -> RunContents | None:
-    """`op3mjx.train.load_run` (LoadedRun: params, env_config, network: NetworkConfig, info), if present."""
+def _from_train_run(run_dir: Path) -> RunContents:
+    """An op3mjx.train run dir, read with `op3mjx.networks.load_run` (FileNotFoundError if it is not one)."""
+    from op3mjx import networks
     try:
-        from op3mjx import train  # written in parallel; may be absent
-    except ImportError:
-        return None
-    loader = getattr(train, "load_run", None)
-    if loader is None:
-        return None
-    try:
-        run = loader(run_dir)
+        run = networks.load_run(run_dir)
     except (KeyError, TypeError, ValueError) as err:
         raise ValueError(f"{run_dir}: cannot read the op3mjx.train run ({type(err).__name__}: {err})") from None
-    get = (lambda k: run.get(k)) if isinstance(run, Mapping) else (lambda k: getattr(run, k, None))
-    params, cfg = get("params"), get("env_config")
-    if params is None or cfg is None:
-        return None
-    if isinstance(cfg, Mapping):
-        cfg = env_config_from_dict(cfg)
-    network = get("network") or {}
-    if dataclasses.is_dataclass(network):
-        network = dataclasses.asdict(network)
-    info = get("info") or {}
-    hidden = _first(network, "policy_hidden_layer_sizes", "hidden_sizes")
-    normalize = _first(network, "normalize_observations", default=True)
-    return RunContents(params=params, env_config=cfg, hidden_sizes=tuple(hidden) if hidden else None,
-                       activation=str(_first(network, "activation", default=DEFAULT_ACTIVATION)),
-                       algo=str(_first(info, "algo", "algorithm", default="unknown")),
-                       normalize_observations=bool(normalize),
-                       extra={k: info[k] for k in ("format", "env_steps") if k in info})
+    return RunContents(params=run.params, env_config=run.env_config,
+                       hidden_sizes=tuple(run.network.policy_hidden_layer_sizes), activation=run.network.activation,
+                       algo=str(run.info.get("algo", "unknown")),
+                       normalize_observations=run.network.normalize_observations,
+                       extra={k: run.info[k] for k in ("format", "env_steps") if k in run.info})
 
 
 def load_run(run_dir: str | Path) -> RunContents:
@@ -477,13 +459,10 @@ def load_run(run_dir: str | Path) -> RunContents:
     config_path = run_dir / "config.json"
     if params_path is None:  # not the documented layout: an op3mjx.train run dir?
         try:
-            from_train = _from_train_module(run_dir)
+            return _from_train_run(run_dir)
         except FileNotFoundError as err:
             raise FileNotFoundError(f"{run_dir} is neither an op3mjx.train run dir ({err}) nor the documented "
                                     f"layout (config.json + {' or '.join(PARAMS_FILES)})") from None
-        if from_train is not None:
-            return from_train
-        raise FileNotFoundError(f"{run_dir} has no params file ({' or '.join(PARAMS_FILES)})")
     if not config_path.is_file():
         raise FileNotFoundError(f"{config_path} is missing (a run folder needs config.json and {params_path.name})")
     try:

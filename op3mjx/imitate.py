@@ -6,7 +6,7 @@ the data also covers states off the teacher's own path (the teacher is still ask
 Then the brax PPO networks of `op3mjx.train` are fitted to that data: the observation normaliser to the
 observations' mean/std, the policy's tanh-Gaussian to the teacher's action (pre-tanh mean = atanh(action),
 std = `init_std`), the value network to the discounted returns. `write_warm_start` saves the result as a run
-dir that `--init-from` (and `train.load_run`, `op3mjx.export`) accept.
+dir that `--init-from` (and `networks.load_run`, `op3mjx.export`) accept.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ import numpy as np
 import optax
 
 from op3mjx import env as env_lib
-from op3mjx import run_io, train
+from op3mjx import networks, run_io
 from op3mjx.algos.base import raw_scale
 
 ACTION_LIMIT = 0.99  # targets are clipped to |a| <= this before atanh (the policy's tanh never reaches 1)
@@ -101,7 +101,7 @@ def reward_to_go(reward: np.ndarray, alive: np.ndarray, discount: float) -> np.n
     return ret
 
 
-def fit_warm_start(demos: Demonstrations, network: train.NetworkConfig, init_std: float, epochs: int,
+def fit_warm_start(demos: Demonstrations, network: networks.NetworkConfig, init_std: float, epochs: int,
                    learning_rate: float, seed: int) -> tuple[Any, dict]:
     """(normalizer, policy, value) params of `network` fitted to `demos` (full-batch Adam, `epochs` steps
     each), and the fit's diagnostics: final losses and the max |deterministic action - teacher action|."""
@@ -112,8 +112,8 @@ def fit_warm_start(demos: Demonstrations, network: train.NetworkConfig, init_std
     if len(demos.obs) == 0:
         raise ValueError("fit_warm_start: no demonstration samples")
     obs_size, action_size = demos.obs.shape[1], demos.action.shape[1]
-    networks = train.build_networks(network, obs_size, action_size)
-    template = train.params_template(networks, obs_size)
+    nets = networks.build_networks(network, obs_size, action_size)
+    template = networks.params_template(nets, obs_size)
     normalizer = running_statistics.update(template[0], jnp.asarray(demos.obs))
     obs = jnp.asarray(demos.obs)
     pre_mean = jnp.arctanh(jnp.clip(jnp.asarray(demos.action), -ACTION_LIMIT, ACTION_LIMIT))
@@ -121,17 +121,17 @@ def fit_warm_start(demos: Demonstrations, network: train.NetworkConfig, init_std
     ret = jnp.asarray(demos.ret)
 
     def policy_loss(p):
-        out = networks.policy_network.apply(normalizer, p, obs)
+        out = nets.policy_network.apply(normalizer, p, obs)
         loc, raw = jnp.split(out, 2, axis=-1)
         return jnp.mean((loc - pre_mean) ** 2) + jnp.mean((raw - raw_std) ** 2)
 
     def value_loss(p):
-        return jnp.mean((networks.value_network.apply(normalizer, p, obs) - ret) ** 2)
+        return jnp.mean((nets.value_network.apply(normalizer, p, obs) - ret) ** 2)
 
     key_p, key_v = jax.random.split(jax.random.PRNGKey(seed))
-    policy = _fit(policy_loss, networks.policy_network.init(key_p), epochs, learning_rate)
-    value = _fit(value_loss, networks.value_network.init(key_v), epochs, learning_rate)
-    loc = jnp.split(networks.policy_network.apply(normalizer, policy, obs), 2, axis=-1)[0]
+    policy = _fit(policy_loss, nets.policy_network.init(key_p), epochs, learning_rate)
+    value = _fit(value_loss, nets.value_network.init(key_v), epochs, learning_rate)
+    loc = jnp.split(nets.policy_network.apply(normalizer, policy, obs), 2, axis=-1)[0]
     action_err = jnp.abs(jnp.tanh(loc) - jnp.clip(jnp.asarray(demos.action), -ACTION_LIMIT, ACTION_LIMIT))
     diagnostics = {"policy_loss": float(policy_loss(policy)), "value_loss": float(value_loss(value)),
                    "return_var": float(jnp.var(ret)), "max_action_error": float(action_err.max()),
@@ -155,13 +155,13 @@ def _fit(loss_fn: Callable, params: Any, steps: int, learning_rate: float) -> An
     return run(params)
 
 
-def write_warm_start(out_dir: str | Path, params: Any, network: train.NetworkConfig,
+def write_warm_start(out_dir: str | Path, params: Any, network: networks.NetworkConfig,
                      env_config: env_lib.EnvConfig, info: dict) -> Path:
-    """Writes `params` as a run dir for `--init-from` / `train.load_run` (policy.json + params.msgpack) and
+    """Writes `params` as a run dir for `--init-from` / `networks.load_run` (policy.json + params.msgpack) and
     `info` as warm_start.json; returns the dir."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    train.write_params(out, params, "imitation", 0, network, env_config, int(np.shape(params[0].mean)[0]),
+    networks.write_params(out, params, "imitation", 0, network, env_config, int(np.shape(params[0].mean)[0]),
                        len(env_lib.gait.POLICY_PARAM_NAMES))
     run_io.write_json(out / "warm_start.json", {"written_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **info})
     return out

@@ -18,7 +18,7 @@ A range of (1, 1) (friction: None) leaves that field alone. IMU noise (per sampl
 reset), in m/s^2, are not model fields: `OP3Env` adds them to the accelerometer window it observes (rewards
 and metrics keep the true signal), drawn from the env's info rng. Like the start offset and the vibration
 signal, the bias is drawn by `OP3Env.reset`: once per episode in evaluation, but once per env in training,
-where brax's auto-reset replays each env's first reset for all its episodes (`op3mjx.train.training_env`).
+where brax's auto-reset replays each env's first reset for all its episodes (`op3mjx.brax_env.training_env`).
 """
 
 from __future__ import annotations

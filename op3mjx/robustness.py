@@ -80,15 +80,15 @@ def _policy_dir_subject(path: Path) -> Subject:
 
 def _run_dir_subject(path: Path) -> Subject:
     import jax
-    from op3mjx import evaluate, train
+    from op3mjx import evaluate, networks
     try:
-        loaded = train.load_run(path)
+        loaded = networks.load_run(path)
     except (ValueError, KeyError, TypeError) as err:
         raise ValueError(f"{path} is not a readable op3mjx.train run dir: {err}") from None
     normalizer, policy_params, value = loaded.params
     zeros = jax.tree_util.tree_map(np.zeros_like, policy_params)
     return Subject(str(path), "run_dir", evaluate.nominal(loaded.env_config),
-                   train.deterministic_policy(loaded.make_policy), loaded.params, (normalizer, zeros, value),
+                   networks.deterministic_policy(loaded.make_policy), loaded.params, (normalizer, zeros, value),
                    trained_randomization=loaded.env_config.randomization)
 
 
@@ -141,10 +141,10 @@ def _mjx_case(subject: Subject, config, episodes: int, seed: int, steps: int | N
               systems: Sequence[Any] = (None,)) -> list[tuple[dict, dict, dict]]:
     """[(policy summary, default summary, `paired_acc_std_diff`)] for each model in `systems` (None: the env's
     own), each episode in its own randomised model if `config.randomization` randomises the model."""
-    from op3mjx import rollout, train
+    from op3mjx import brax_env, rollout
     from op3mjx.env import OP3Env
     env = OP3Env(config)
-    randomize = train.randomization_fn(env)
+    randomize = brax_env.randomization_fn(env)
     out = []
     for sys in systems:
         out.append(_compare(*(rollout.evaluate(env, subject.act, episodes, seed, num_steps=steps, params=p, sys=sys,

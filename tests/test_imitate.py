@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from op3mjx import env as env_lib
-from op3mjx import imitate, train
+from op3mjx import imitate, networks
 
 
 def _clock_demos(n: int = 512, obs_size: int = 12, seed: int = 0) -> imitate.Demonstrations:
@@ -22,20 +22,20 @@ def _clock_demos(n: int = 512, obs_size: int = 12, seed: int = 0) -> imitate.Dem
 def test_clone_reproduces_the_teacher_and_loads_as_a_warm_start(tmp_path):
     config = env_lib.EnvConfig(terrain="paper_x4", observe_gait_step=True)
     demos = _clock_demos(obs_size=env_lib.observation_size(config))  # the env's observation size
-    network = train.NetworkConfig()
+    network = networks.NetworkConfig()
     params, fit = imitate.fit_warm_start(demos, network, init_std=0.3, epochs=1500, learning_rate=1e-3, seed=0)
     assert fit["mean_action_error"] < 0.02 and fit["max_action_error"] < 0.25, fit
     assert fit["value_loss"] < 0.05 * fit["return_var"], fit
     np.testing.assert_allclose(np.asarray(params[0].mean), demos.obs.mean(0), atol=1e-4)  # normaliser fitted
 
     out = imitate.write_warm_start(tmp_path / "ws", params, network, config, {"fit": fit})
-    train._check_init_from(out, network, env_lib.observation_size(config))  # accepted by --init-from
-    loaded = train.load_run(out)
+    networks.check_init_from(out, network, env_lib.observation_size(config))  # accepted by --init-from
+    loaded = networks.load_run(out)
     policy = loaded.make_policy(loaded.params, deterministic=True)
     act = np.asarray(jax.jit(lambda o: policy(o, jax.random.PRNGKey(0))[0])(demos.obs[:64]))
     np.testing.assert_allclose(act, demos.action[:64], atol=0.1)
     # the stochastic policy's std is the requested one (brax tanh-normal: softplus(raw) + 0.001)
-    out_net = train.build_networks(network, demos.obs.shape[1], 6).policy_network.apply(
+    out_net = networks.build_networks(network, demos.obs.shape[1], 6).policy_network.apply(
         loaded.params[0], loaded.params[1], demos.obs[:64])
     std = jax.nn.softplus(jnp.split(out_net, 2, axis=-1)[1]) + 1e-3
     np.testing.assert_allclose(np.asarray(std), 0.3, atol=0.03)
@@ -49,9 +49,9 @@ def test_fit_refuses_empty_data_and_bad_settings():
     empty = imitate.Demonstrations(obs=demos.obs[:0], action=demos.action[:0], ret=demos.ret[:0],
                                    episodes=0, successes=0)
     with pytest.raises(ValueError, match="no demonstration"):
-        imitate.fit_warm_start(empty, train.NetworkConfig(), 0.3, 10, 1e-3, 0)
+        imitate.fit_warm_start(empty, networks.NetworkConfig(), 0.3, 10, 1e-3, 0)
     with pytest.raises(ValueError, match="init_std"):
-        imitate.fit_warm_start(demos, train.NetworkConfig(), 0.0, 10, 1e-3, 0)
+        imitate.fit_warm_start(demos, networks.NetworkConfig(), 0.0, 10, 1e-3, 0)
 
 
 def test_demonstrations_follow_the_teacher_and_hold_the_reward_to_go():

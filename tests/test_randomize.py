@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from brax.envs.wrappers import training as brax_wrappers
 
-from op3mjx import randomize, train
+from op3mjx import brax_env, randomize, run_config, typed_config
 from op3mjx.algos import loop
 from op3mjx.env import EnvConfig, OP3Env
 from op3mjx.randomize import RandomizationConfig
@@ -148,24 +148,24 @@ def test_bad_ranges_raise():
 
 def test_train_wires_randomisation_for_every_algorithm(tmp_path):
     for algo in ("ppo", "a2c", "trpo", "ppo_brax"):
-        cfg = train.RunConfig(algo=algo, preprocess="raw", terrain="flat", num_envs=4, timesteps=8, seed=0,
+        cfg = run_config.RunConfig(algo=algo, preprocess="raw", terrain="flat", num_envs=4, timesteps=8, seed=0,
                               out_dir=str(tmp_path / algo), randomize=True,
                               env_overrides=(("randomization.kp_scale", "0.8,1.2"),))
-        plan = train.validate(cfg)
+        plan = run_config.validate(cfg)
         assert plan.env_config.randomization.kp_scale == (0.8, 1.2)
-        assert "--randomize" in train.to_argv(plan.config)
-    with pytest.raises(train.RunConfigError, match="kp_scale"):
-        train.validate(dataclasses.replace(cfg, env_overrides=(("randomization.kp_scale", "2,1"),)))
-    assert train.validate(dataclasses.replace(cfg, randomize=False, env_overrides=())).env_config.randomization is None
+        assert "--randomize" in run_config.to_argv(plan.config)
+    with pytest.raises(typed_config.RunConfigError, match="kp_scale"):
+        run_config.validate(dataclasses.replace(cfg, env_overrides=(("randomization.kp_scale", "2,1"),)))
+    assert run_config.validate(dataclasses.replace(cfg, randomize=False, env_overrides=())).env_config.randomization is None
     environment = OP3Env(plan.env_config)
-    fn = train.randomization_fn(environment)
+    fn = brax_env.randomization_fn(environment)
     keys = jax.random.split(jax.random.PRNGKey(0), 4)
     # our loop's wrapping and brax's (ppo_brax): the domain-randomisation wrapper must keep training_env
-    for wrapped in (loop.wrap_for_training(train.training_env(environment), 8, randomization_fn=lambda s: fn(s, rng=keys)),
-                    brax_wrappers.wrap(train.training_env(environment), 8, randomization_fn=lambda s: fn(s, rng=keys))):
+    for wrapped in (loop.wrap_for_training(brax_env.training_env(environment), 8, randomization_fn=lambda s: fn(s, rng=keys)),
+                    brax_wrappers.wrap(brax_env.training_env(environment), 8, randomization_fn=lambda s: fn(s, rng=keys))):
         state = jax.eval_shape(wrapped.reset, keys)
-        assert isinstance(state.pipeline_state, train.PackedState)  # training_env's reset ran
-        assert train.FIRST_INFO_KEY in state.info
+        assert isinstance(state.pipeline_state, brax_env.PackedState)  # training_env's reset ran
+        assert brax_env.FIRST_INFO_KEY in state.info
         stepped = jax.eval_shape(wrapped.step, state, jax.ShapeDtypeStruct((4, 6), jnp.float32))
         assert stepped.obs.shape == (4, environment.observation_size)
     assert environment.sys is not None and not isinstance(environment.sys.body_mass, jax.ShapeDtypeStruct)

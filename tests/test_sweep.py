@@ -336,12 +336,13 @@ def test_killed_sweep_resumes_without_retraining_finished_cells(killed_and_resum
 
 
 def test_sweep_writes_every_output(killed_and_resumed):
+    from op3mjx import run_config
     out = killed_and_resumed["out"]
     rows = tables.read_summary_csv(out / "summary.csv")
     assert [(r["algo"], r["preprocess"]) for r in rows] == [
         ("default_gait", "none"), ("ppo", "raw"), ("ppo", "wavelet"), ("a2c", "raw"), ("a2c", "wavelet")]
     for r in rows:
-        assert r["eval_episodes"] == 2 and r["eval_seed"] == sweep.EVAL_SEED  # the same held episodes
+        assert r["eval_episodes"] == 2 and r["eval_seed"] == run_config.EVAL_SEED  # the same held episodes
         for k in (*tables.ACC_COLUMNS, "success_rate", "mean_return", "mean_distance_m"):
             assert r[k] is not None and math.isfinite(r[k]), (r, k)
         assert r["acc_std_avg"] == pytest.approx((r["acc_std_x"] + r["acc_std_y"] + r["acc_std_z"]) / 3, rel=1e-5)

@@ -27,7 +27,7 @@ import numpy as np
 import pytest
 
 from op3mjx import env as env_lib
-from op3mjx import export, run_io, train
+from op3mjx import brax_env, export, networks, run_config, run_io, train, typed_config
 from op3mjx.algos import checkpoint
 from op3mjx.algos.base import with_exploration_std
 
@@ -106,7 +106,7 @@ def test_tiny_run_writes_the_run_dir(tiny_run):
     assert summary["physics_steps_per_s"] == pytest.approx(128 * summary["env_steps_per_s"])
     assert 0 < summary["compile_time_s"] <= summary["time_to_first_progress_s"] <= summary["training_time_s"]
     ev = summary["eval"]
-    assert ev["episodes"] == 2 and summary["eval_seed"] == train.EVAL_SEED
+    assert ev["episodes"] == 2 and summary["eval_seed"] == run_config.EVAL_SEED
     assert all(math.isfinite(ev[k]) for k in ("mean_return", "mean_distance_m", "acc_std_avg"))
     assert 0 <= ev["success_rate"] <= 1 and 1 <= ev["mean_length_steps"] <= EPISODE_STEPS
     assert summary["device"]["platform"] == "cpu"
@@ -124,7 +124,7 @@ def test_tiny_run_writes_the_run_dir(tiny_run):
     ended = [r for r in rows if r["episodes"] and float(r["episodes"]) > 0]
     assert ended and all(math.isfinite(float(r["episode_return"])) for r in ended)
     # Every episode either falls or runs to the time limit (5 steps): an auto-reset that carried the env's
-    # episode info over would end later episodes after one step (see train.training_env).
+    # episode info over would end later episodes after one step (see brax_env.training_env).
     for r in ended:
         fell, timeout = float(r["fall_rate"]), float(r["timeout_rate"])
         assert fell + timeout == pytest.approx(1.0)
@@ -132,14 +132,14 @@ def test_tiny_run_writes_the_run_dir(tiny_run):
             assert float(r["episode_length"]) == pytest.approx(EPISODE_STEPS), r
 
     config = run_io.read_json(out / "config.json")
-    assert config["format"] == train.FORMAT and config["run_config"]["algo"] == "ppo"
+    assert config["format"] == networks.FORMAT and config["run_config"]["algo"] == "ppo"
     assert {"jax", "mujoco", "brax"} <= set(config["versions"]) and config["device"]["count"] >= 1
     assert config["resolved"]["algo_config"]["unroll_length"] == UNROLL
     assert config["resolved"]["network"]["value_hidden_layer_sizes"] == [32, 32]
     assert config["derived"]["steps_per_update"] == PER_UPDATE and len(config["sessions"]) == 1
     # config.json's command line rebuilds the same RunConfig
     argv = shlex.split(config["cli"])[3:]
-    again = train.validate(train.config_from_args(train.build_parser().parse_args(argv)))
+    again = run_config.validate(train.config_from_args(train.build_parser().parse_args(argv)))
     assert train._identity(again) == config["identity"]
 
     tags = _tb_scalars(out / "tb")
@@ -148,18 +148,18 @@ def test_tiny_run_writes_the_run_dir(tiny_run):
 
 
 def test_load_policy_reproduces_the_trained_policy(tiny_run):
-    policy, env_config = train.load_policy(tiny_run)
+    policy, env_config = networks.load_policy(tiny_run)
     assert env_config == env_lib.EnvConfig(terrain="flat", preprocess="raw", episode_steps=EPISODE_STEPS)
     check = np.load(tiny_run / "policy_check.npz")
-    actions = train.policy_actions(policy, check["obs"])
+    actions = networks.policy_actions(policy, check["obs"])
     assert actions.shape == (8, 6) and np.abs(actions).max() <= 1
     np.testing.assert_allclose(actions, check["actions"], rtol=1e-6, atol=1e-6)
     assert np.ptp(actions, axis=0).max() > 1e-3  # not a constant function
     # the check can fail: an untrained network of the same shape acts differently
-    loaded = train.load_run(tiny_run)
-    nets = train.build_networks(loaded.network, loaded.observation_size, loaded.action_size)
-    fresh = loaded.make_policy(train.params_template(nets, loaded.observation_size), deterministic=True)
-    assert np.abs(train.policy_actions(fresh, check["obs"]) - check["actions"]).max() > 1e-3
+    loaded = networks.load_run(tiny_run)
+    nets = networks.build_networks(loaded.network, loaded.observation_size, loaded.action_size)
+    fresh = loaded.make_policy(networks.params_template(nets, loaded.observation_size), deterministic=True)
+    assert np.abs(networks.policy_actions(fresh, check["obs"]) - check["actions"]).max() > 1e-3
 
 
 def test_robustness_subject_of_a_run_dir_is_the_trained_policy_and_its_default_gait(tiny_run):
@@ -256,7 +256,7 @@ def test_num_envs_must_split_over_the_devices(tmp_path, capsys, nothing_built, m
 
 
 def test_api_validation_and_typed_overrides(tmp_path, nothing_built):
-    cfg = train.RunConfig(
+    cfg = run_config.RunConfig(
         algo="trpo", preprocess="fuzzy_a", terrain="paper_x4", num_envs=8, timesteps=1000, seed=3,
         out_dir=str(tmp_path / "x"),
         algo_overrides=(("max_kl", "0.02"), ("vf_max_grad_norm", "none"), ("normalize_advantage", "false")),
@@ -264,7 +264,7 @@ def test_api_validation_and_typed_overrides(tmp_path, nothing_built):
                        ("preprocess_params.num_subwindows", "4"), ("preprocess_params.centers", "0,1,2"),
                        ("observe_gait_step", "true")),
         net_overrides=(("policy_hidden_layer_sizes", (64, 64)), ("activation", "relu")))
-    plan = train.validate(cfg)
+    plan = run_config.validate(cfg)
     a, e, n = plan.algo_config, plan.env_config, plan.network
     assert (a.max_kl, a.vf_max_grad_norm, a.normalize_advantage) == (0.02, None, False)
     assert (e.step_length, e.reward.forward, e.sim.iterations) == (0.02, 30.0, 3)
@@ -273,30 +273,30 @@ def test_api_validation_and_typed_overrides(tmp_path, nothing_built):
     assert (n.policy_hidden_layer_sizes, n.activation) == ((64, 64), "relu")
     assert plan.steps_per_update == 8 * a.unroll_length and plan.planned_env_steps >= 1000
     # the same through the CLI's --set
-    args = train.build_parser().parse_args(train.to_argv(cfg))
-    assert train._identity(train.validate(train.config_from_args(args))) == train._identity(plan)
-    with pytest.raises(train.RunConfigError, match="vf_minibatches"):
-        train.validate(dataclasses.replace(cfg, num_envs=3, algo_overrides=(("unroll_length", 3),)))
+    args = train.build_parser().parse_args(run_config.to_argv(cfg))
+    assert train._identity(run_config.validate(train.config_from_args(args))) == train._identity(plan)
+    with pytest.raises(typed_config.RunConfigError, match="vf_minibatches"):
+        run_config.validate(dataclasses.replace(cfg, num_envs=3, algo_overrides=(("unroll_length", 3),)))
 
 
 def test_configs_stored_before_eulerdamp_existed_keep_it_on(tmp_path, nothing_built):
     """Runs and policies written before SimConfig.eulerdamp ran with MuJoCo's implicit damping: a reader of
     their files gets it on, and a --resume of such a run with it off is refused."""
-    plan = train.validate(train.RunConfig(algo="ppo", preprocess="raw", terrain="flat", num_envs=4, timesteps=100,
+    plan = run_config.validate(run_config.RunConfig(algo="ppo", preprocess="raw", terrain="flat", num_envs=4, timesteps=100,
                                           seed=0, out_dir=str(tmp_path / "run"), resume=True,
                                           env_overrides=(("sim.eulerdamp", "false"),)))
     assert plan.env_config.sim.eulerdamp is False
     identity = train._identity(plan)
     del identity["env_config"]["sim"]["eulerdamp"]
     (tmp_path / "run").mkdir()
-    run_io.write_json(tmp_path / "run" / "config.json", {"format": train.FORMAT, "identity": identity})
-    with pytest.raises(train.RunConfigError, match="eulerdamp: True in the run dir, False now"):
+    run_io.write_json(tmp_path / "run" / "config.json", {"format": networks.FORMAT, "identity": identity})
+    with pytest.raises(typed_config.RunConfigError, match="eulerdamp: True in the run dir, False now"):
         train._inspect_out_dir(plan)
     stored = export.env_config_to_dict(plan.env_config)
     del stored["sim"]["eulerdamp"]
     assert export.env_config_from_dict(stored).sim.eulerdamp is True
-    assert train.from_dict(env_lib.EnvConfig, identity["env_config"], "env").sim.eulerdamp is True
-    assert train.from_dict(env_lib.EnvConfig, train._identity(plan)["env_config"], "env") == plan.env_config
+    assert typed_config.from_dict(env_lib.EnvConfig, identity["env_config"], "env").sim.eulerdamp is True
+    assert typed_config.from_dict(env_lib.EnvConfig, train._identity(plan)["env_config"], "env") == plan.env_config
 
 
 def test_bad_input_exit_code_through_the_real_cli(tmp_path):
@@ -330,7 +330,7 @@ def test_training_env_resets_episode_info_and_drops_zero_size_arrays():
     from op3mjx.algos import loop
 
     toy = type("Toy", (_CounterEnv, Env), {})()
-    env = loop.wrap_for_training(train.training_env(toy), episode_length=10)
+    env = loop.wrap_for_training(brax_env.training_env(toy), episode_length=10)
     state = jax.jit(env.reset)(jax.random.split(jax.random.PRNGKey(0), 2))
     assert all(x.size > 0 for x in jax.tree_util.tree_leaves(state))
     step = jax.jit(env.step)
@@ -340,12 +340,12 @@ def test_training_env_resets_episode_info_and_drops_zero_size_arrays():
         ts.append(int(state.info["t"][0]))
     assert ts == [1, 2, 3, 1, 2, 3, 1, 2]  # the info counter restarts with every episode
     # the pipeline state was packed and unpacked at every step (and reset with the episode: x counts steps)
-    assert isinstance(state.pipeline_state, train.PackedState)
+    assert isinstance(state.pipeline_state, brax_env.PackedState)
     np.testing.assert_array_equal(np.asarray(state.pipeline_state.unpack()["x"]), np.full((2, 2), 2.0))
     # brax's Evaluator (EvalWrapper adds metrics['reward'], which the env's step would drop) runs on it
     from brax import envs as brax_envs
     from brax.training import acting
-    evaluator = acting.Evaluator(brax_envs.training.wrap(train.training_env(toy), episode_length=4),
+    evaluator = acting.Evaluator(brax_envs.training.wrap(brax_env.training_env(toy), episode_length=4),
                                  lambda params: (lambda obs, key: (jnp.zeros((obs.shape[0], 1)), {})),
                                  num_eval_envs=2, episode_length=4, action_repeat=1, key=jax.random.PRNGKey(0))
     metrics = evaluator.run_evaluation(None, {})
@@ -375,7 +375,7 @@ def test_out_dir_conflicts_are_refused_before_anything_is_built(tiny_run, capsys
 def test_ppo_brax_cannot_resume_an_unfinished_run(tmp_path, capsys, nothing_built):
     out = tmp_path / "run"
     out.mkdir()
-    run_io.write_json(out / "config.json", {"format": train.FORMAT, "identity": {}})
+    run_io.write_json(out / "config.json", {"format": networks.FORMAT, "identity": {}})
     rc, err = _main(["--algo", "ppo_brax", *TINY[2:], "--out", out, "--resume"], capsys)
     assert rc == 2 and "cannot resume" in err, err
 
@@ -449,7 +449,7 @@ def test_sigkill_then_resume_continues_the_run(tiny_run, tmp_path):
     config = run_io.read_json(out / "config.json")
     assert [s["resumed_from_update"] for s in config["sessions"]] == [0, killed_at]
     # exact resume: the killed + resumed run ends with the straight run's params and eval
-    a, b = train.load_run(tiny_run), train.load_run(out)
+    a, b = networks.load_run(tiny_run), networks.load_run(out)
     for x, y in zip(jax.tree_util.tree_leaves(a.params), jax.tree_util.tree_leaves(b.params)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert summary["eval"] == run_io.read_json(tiny_run / "summary.json")["eval"]
@@ -469,7 +469,7 @@ def test_time_budget_stops_saves_and_resumes_to_the_straight_run(tiny_run, tmp_p
     assert proc.returncode == 0, proc.stdout[-5000:]
     summary = run_io.read_json(out / "summary.json")
     assert summary["env_steps"] == TIMESTEPS and summary["stopped_by_time_budget"] is False
-    a, b = train.load_run(tiny_run), train.load_run(out)
+    a, b = networks.load_run(tiny_run), networks.load_run(out)
     for x, y in zip(jax.tree_util.tree_leaves(a.params), jax.tree_util.tree_leaves(b.params)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
@@ -488,9 +488,9 @@ def test_init_from_warm_starts_and_refuses_params_that_do_not_fit(tiny_run, tmp_
     assert summary["init_from"] == str(tiny_run) and summary["env_steps"] == PER_UPDATE
     config = run_io.read_json(out / "config.json")
     assert "--init-from" in config["cli"]
-    a, b = train.load_run(tiny_run), train.load_run(out)
-    nets = train.build_networks(a.network, a.observation_size, a.action_size)
-    fresh = train.params_template(nets, a.observation_size)
+    a, b = networks.load_run(tiny_run), networks.load_run(out)
+    nets = networks.build_networks(a.network, a.observation_size, a.action_size)
+    fresh = networks.params_template(nets, a.observation_size)
 
     def policy_gap(p, q):
         return max(float(np.abs(np.asarray(x) - np.asarray(y)).max())
@@ -541,18 +541,18 @@ def test_freeze_normalizer_flag_is_checked_and_kept(tmp_path, capsys):
     assert not (tmp_path / "refused").exists()
     args = train.build_parser().parse_args([str(x) for x in TINY + ["--out", tmp_path / "a", "--freeze-normalizer"]])
     cfg = train.config_from_args(args)
-    assert cfg.freeze_normalizer and "--freeze-normalizer" in train.to_argv(cfg)
+    assert cfg.freeze_normalizer and "--freeze-normalizer" in run_config.to_argv(cfg)
     plain = train.config_from_args(train.build_parser().parse_args([str(x) for x in TINY + ["--out", tmp_path / "a"]]))
-    assert "--freeze-normalizer" not in train.to_argv(plain)
-    assert train._identity(train.validate(cfg))["freeze_normalizer"] is True
-    assert train._identity(train.validate(plain))["freeze_normalizer"] is False
+    assert "--freeze-normalizer" not in run_config.to_argv(plain)
+    assert train._identity(run_config.validate(cfg))["freeze_normalizer"] is True
+    assert train._identity(run_config.validate(plain))["freeze_normalizer"] is False
 
 
 def test_init_std_sets_the_warm_start_exploration_std(tiny_run, tmp_path, capsys):
     """--init-std: brax's tanh-normal of the warm start has that std in every state, the same means and the
     same value network; out of range, or with ppo_brax, it is refused."""
-    run = train.load_run(tiny_run)
-    nets = train.build_networks(run.network, run.observation_size, run.action_size)
+    run = networks.load_run(tiny_run)
+    nets = networks.build_networks(run.network, run.observation_size, run.action_size)
     obs = jnp.asarray(np.random.default_rng(1).normal(size=(7, run.observation_size)) * 3, jnp.float32)
     changed = with_exploration_std(run.params, 0.05)
 
@@ -580,21 +580,21 @@ def test_init_std_sets_the_warm_start_exploration_std(tiny_run, tmp_path, capsys
         assert exit_info.value.code == 2 and re.search(message, err), err
     args = train.build_parser().parse_args([str(x) for x in TINY + ["--out", tmp_path / "a", "--init-from", tiny_run,
                                                                     "--init-std", "0.1"]])
-    argv = train.to_argv(train.config_from_args(args))
+    argv = run_config.to_argv(train.config_from_args(args))
     assert argv[argv.index("--init-std") + 1] == "0.1"
     args = train.build_parser().parse_args([str(x) for x in TINY + ["--out", tmp_path / "b", "--start-at-default-gait"]])
     cfg = train.config_from_args(args)
-    assert cfg.init_action == (0.0,) * 6 and "--start-at-default-gait" in train.to_argv(cfg)
+    assert cfg.init_action == (0.0,) * 6 and "--start-at-default-gait" in run_config.to_argv(cfg)
     args = train.build_parser().parse_args([str(x) for x in TINY + ["--out", tmp_path / "c", "--start-at-action",
                                                                     "0.3,0,0,0,-0.3,-0.3"]])
     cfg = train.config_from_args(args)
     assert cfg.init_action == (0.3, 0.0, 0.0, 0.0, -0.3, -0.3)
-    assert train.config_from_args(train.build_parser().parse_args(train.to_argv(cfg))) == cfg
+    assert train.config_from_args(train.build_parser().parse_args(run_config.to_argv(cfg))) == cfg
 
 
 def test_default_gait_policy_is_the_policy_network_acting_exactly_zero():
     obs_size, action_size = 391, 6
-    policy, params = train.default_gait_policy(train.NetworkConfig(), obs_size, action_size)
+    policy, params = networks.default_gait_policy(networks.NetworkConfig(), obs_size, action_size)
     obs = jnp.asarray(np.random.default_rng(0).normal(size=(5, obs_size)) * 3, jnp.float32)
     actions = jax.vmap(lambda o: policy(params, o, jax.random.PRNGKey(0))[0])(obs)
     assert actions.shape == (5, action_size) and np.all(np.asarray(actions) == 0.0)

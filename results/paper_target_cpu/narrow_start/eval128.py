@@ -6,7 +6,7 @@ constant and the given run dirs; rows are appended to eval128.json (next to this
 import json, sys, time
 from pathlib import Path
 import jax.numpy as jnp, numpy as np
-from op3mjx import env as env_lib, rollout, train
+from op3mjx import env as env_lib, networks, rollout
 
 path = Path(__file__).with_name("eval128.json")
 out = json.loads(path.read_text()) if path.exists() else {
@@ -17,7 +17,7 @@ done = {r["policy"] for r in out["rows"]}
 runs = dict(a.split("=", 1) for a in sys.argv[1:])
 if not runs:
     sys.exit(__doc__)
-env = env_lib.OP3Env(train.load_policy(next(iter(runs.values())))[1])
+env = env_lib.OP3Env(networks.load_policy(next(iter(runs.values())))[1])
 
 def constant(a):
     a = jnp.asarray(a, jnp.float32)
@@ -25,7 +25,7 @@ def constant(a):
 
 cases = [("default gait (action 0)", lambda: constant([0.0] * 6)),
          ("constant [0.3, 0, 0, 0, -0.3, -0.3]", lambda: constant([0.3, 0, 0, 0, -0.3, -0.3]))]
-cases += [(name, lambda d=d: train.load_policy(d)[0]) for name, d in runs.items()]
+cases += [(name, lambda d=d: networks.load_policy(d)[0]) for name, d in runs.items()]
 for name, make in cases:
     if any(p.split(" (")[0] == name.split(" (")[0] for p in done):
         continue
