@@ -77,7 +77,7 @@ def training_env(environment):
        clock and progress origin from the restored physics state; the balls' ages and next ball would
        still be the old episode's). The wrapper stores the reset info and restores it at the first step of every episode,
        recognised by EpisodeWrapper's step counter being 0 (AutoReset zeroes it for envs that were done; on
-       the very first step this restores the same values). Assumes action_repeat = 1 (what run() uses).
+       the very first step this restores the same values). Assumes action_repeat = 1 (what `op3mjx.train.run` uses).
        So, as in brax generally, every episode of an env replays that env's first reset: its start offset,
        IMU bias and vibration signal are drawn once per env (num_envs distinct draws per run), not per
        episode.
