@@ -163,8 +163,9 @@ def _choice(name: str, flag: str, value: Any, valid) -> str:
     return value
 
 
-def _validate_ppo_brax(acfg, num_envs: int, ndev: int) -> None:
-    from op3mjx.algos import base
+def _validate_ppo_brax(acfg, num_envs: int, ndev: int) -> int:
+    """ppo_brax's hyperparameters and batching checked; returns its minibatch size (envs)."""
+    from op3mjx.algos import base, ppo_brax
     try:
         base.check_positive(learning_rate=acfg.learning_rate, num_minibatches=acfg.num_minibatches,
                             num_updates_per_batch=acfg.num_updates_per_batch, unroll_length=acfg.unroll_length,
@@ -175,19 +176,12 @@ def _validate_ppo_brax(acfg, num_envs: int, ndev: int) -> None:
             base.check_positive(max_grad_norm=acfg.max_grad_norm)
         if acfg.batch_size is not None:
             base.check_positive(batch_size=acfg.batch_size)
+        batch = ppo_brax.minibatch_size(acfg, num_envs)
     except ValueError as e:
         raise RunConfigError(f"ppo_brax: {e}") from e
-    batch = acfg.batch_size
-    if batch is None:
-        if num_envs % acfg.num_minibatches:
-            raise RunConfigError(f"ppo_brax: num_envs={num_envs} must be divisible by num_minibatches="
-                                 f"{acfg.num_minibatches} (or set batch_size)")
-        batch = num_envs // acfg.num_minibatches
-    if (batch * acfg.num_minibatches) % num_envs:
-        raise RunConfigError(f"ppo_brax: batch_size x num_minibatches = {batch} x {acfg.num_minibatches} "
-                             f"must be divisible by num_envs={num_envs}")
     if batch % ndev:
         raise RunConfigError(f"ppo_brax: batch_size={batch} must be divisible by the device count ({ndev})")
+    return batch
 
 
 def validate(config: RunConfig) -> Plan:
@@ -296,8 +290,7 @@ def validate(config: RunConfig) -> Plan:
         total_updates = math.ceil(timesteps / steps_per_update)
         planned = total_updates * steps_per_update
     else:  # ppo_brax: brax runs num_evals - 1 epochs of ceil(T / ((num_evals - 1) * spu)) updates
-        _validate_ppo_brax(algo_config, num_envs, ndev)
-        batch = algo_config.batch_size or num_envs // algo_config.num_minibatches
+        batch = _validate_ppo_brax(algo_config, num_envs, ndev)
         steps_per_update = batch * algo_config.num_minibatches * unroll
         brax_num_evals = max(2, min(num_evals, math.ceil(timesteps / steps_per_update) + 1))
         epochs = brax_num_evals - 1

@@ -43,6 +43,21 @@ class PPOBraxConfig:
     batch_size: Optional[int] = None  # None: num_envs // num_minibatches
 
 
+def minibatch_size(cfg: PPOBraxConfig, num_envs: int) -> int:
+    """brax's minibatch size (envs per minibatch): `cfg.batch_size`, or num_envs / num_minibatches; ValueError
+    where brax's batching does not divide."""
+    batch = cfg.batch_size
+    if batch is None:
+        if num_envs % cfg.num_minibatches:
+            raise ValueError(f"num_envs={num_envs} must be divisible by num_minibatches={cfg.num_minibatches} "
+                             "(or set batch_size)")
+        batch = num_envs // cfg.num_minibatches
+    if (batch * cfg.num_minibatches) % num_envs:
+        raise ValueError(f"batch_size x num_minibatches = {batch} x {cfg.num_minibatches} must be divisible by "
+                         f"num_envs={num_envs}")
+    return batch
+
+
 def train_ppo_brax(
     environment,
     num_timesteps: int,
@@ -74,14 +89,7 @@ def train_ppo_brax(
     cfg = base.make_config(PPOBraxConfig, config, **hyperparams)
     base.check_positive(num_envs=num_envs, num_minibatches=cfg.num_minibatches,
                         unroll_length=cfg.unroll_length)
-    batch_size = cfg.batch_size
-    if batch_size is None:
-        if num_envs % cfg.num_minibatches:
-            raise ValueError(f"num_envs={num_envs} must be divisible by "
-                             f"num_minibatches={cfg.num_minibatches}")
-        batch_size = num_envs // cfg.num_minibatches
-    if (batch_size * cfg.num_minibatches) % num_envs:
-        raise ValueError("batch_size * num_minibatches must be divisible by num_envs")
+    batch_size = minibatch_size(cfg, num_envs)
     ensure_brax_compat()
     from brax.training.agents.ppo import train as brax_ppo  # after the shim
 
