@@ -31,7 +31,6 @@ LOOP_ALGOS = ("ppo", "a2c", "trpo")  # algorithms on the resumable shared loop (
 ENV_FLAG_FIELDS = {"terrain": "--terrain", "preprocess": "--preprocess", "episode_steps": "--episode-steps"}
 
 
-
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
     """One training run. Sizes: env steps (= gait steps); `checkpoint_every` in updates.
