@@ -110,7 +110,6 @@ class Plan:
     brax_num_evals: int | None  # ppo_brax: num_evals passed to brax
 
 
-
 def preprocessor_class(name: str) -> type:
     return type(preprocess_lib.make_preprocessor(name))
 
@@ -144,7 +143,6 @@ def resolve_env(cfg: RunConfig) -> env_lib.EnvConfig:
             raise RunConfigError(f"invalid preprocessing parameters for {cfg.preprocess!r}: {e}") from e
         env_cfg = dataclasses.replace(env_cfg, preprocess_params=tuple(sorted(pre_params.items())))
     return env_cfg
-
 
 
 def _check_int(name: str, flag: str, value: Any, minimum: int, optional: bool = False) -> int | None:
