@@ -351,9 +351,9 @@ def check_out_dir(out: Path, settings: dict) -> dict | None:
 
 
 def write_config(plan: Plan, argv: list[str], env_vars: dict) -> dict:
-    from op3mjx import train
+    from op3mjx import provenance
     old = check_out_dir(plan.out, plan.settings) or {}
-    info = train.environment_info()
+    info = provenance.environment_info()
     sessions = list(old.get("sessions", []))
     sessions.append({"started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "argv": argv, "grid": plan.grid,
                      "jobs": plan.jobs, **env_vars})

@@ -37,20 +37,20 @@ import hashlib
 import json
 import math
 import re
-import subprocess
 import sys
-from importlib import metadata
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from op3mjx import deploy, gait, preprocess, run_io, scenarios, scene
+from op3mjx import provenance as provenance_lib
 from op3mjx.env import WINDOW, EnvConfig, RewardConfig, observation_size
 from op3mjx.randomize import RandomizationConfig
 
 DEFAULT_ACTIVATION = "swish"             # brax make_ppo_networks' default (linen.swish)
 PARAMS_FILES = ("params.pkl", "params")
+EXPORT_VERSIONS = ("op3mjx", "numpy", "jax", "jaxlib", "flax", "brax", "mujoco", "mujoco-mjx")  # in the provenance
 _GAIT_UNITS = {
     "period_time": "s", "dsp_ratio": "-", "step_fb_ratio": "-", "x_move": "m", "y_move": "m",
     "angle_move": "rad", "foot_height": "m", "swing_right_left": "m", "swing_top_down": "m",
@@ -159,28 +159,6 @@ def _count(count) -> float | None:
 
 
 # ----- the spec -----
-def _git_commit() -> dict:
-    root = Path(__file__).resolve().parent.parent
-    try:
-        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
-                                timeout=10).stdout.strip() or None
-        dirty = bool(subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                                    capture_output=True, text=True, timeout=10).stdout.strip())
-    except (OSError, subprocess.SubprocessError):
-        commit, dirty = None, None
-    return {"op3mjx_commit": commit, "op3mjx_dirty": dirty}
-
-
-def _versions() -> dict:
-    out = {"python": sys.version.split()[0]}
-    for name in ("op3mjx", "numpy", "jax", "jaxlib", "flax", "brax", "mujoco", "mujoco-mjx"):
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = None
-    return out
-
-
 def _f32(x) -> float:
     """The float32 value of x as its shortest round-tripping decimal (0.6, not 0.6000000238)."""
     return float(str(np.float32(x)))
@@ -210,6 +188,7 @@ def build_spec(env_config: EnvConfig, layers, normalizer, activation: str, algo:
         raise ValueError("the physics timestep must make one gait step exactly 128 physics steps")
 
     sizes = [obs_size] + [int(k.shape[1]) for k, _ in layers]
+    git = provenance_lib.git_commit()
     spec = {
         "format": deploy.FORMAT,
         "schema_version": deploy.SCHEMA_VERSION,
@@ -282,7 +261,9 @@ def build_spec(env_config: EnvConfig, layers, normalizer, activation: str, algo:
         "onnx": None,
         "provenance": {
             "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-            **_git_commit(), "versions": _versions(), **dict(provenance or {}),
+            "op3mjx_commit": git["commit"], "op3mjx_dirty": git["dirty"],
+            "versions": provenance_lib.package_versions(EXPORT_VERSIONS),
+            **dict(provenance or {}),
         },
     }
     return spec

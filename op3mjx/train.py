@@ -56,14 +56,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib.metadata
 import io
 import math
 import os
-import platform
 import shlex
-import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -73,7 +69,7 @@ import numpy as np
 
 from op3mjx import env as env_lib
 from op3mjx import preprocess as preprocess_lib
-from op3mjx import gait, run_io, scene
+from op3mjx import gait, provenance, run_io, scene
 from op3mjx.algos import ALGORITHMS, CheckpointError, CheckpointMismatchError
 from op3mjx.brax_env import randomization_fn, training_env
 from op3mjx.networks import (FORMAT, NetworkConfig, deterministic_policy, load_run, network_factory,
@@ -215,39 +211,6 @@ def _inspect_out_dir(plan: Plan) -> _DirState:
     if summary is not None and latest == plan.total_updates and summary.get("requested_timesteps") == cfg.timesteps:
         return _DirState(previous, latest, env_steps, summary)
     return _DirState(previous, latest, env_steps, None)
-
-
-def _git_commit() -> dict:
-    root = Path(__file__).resolve().parent.parent
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
-                                timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-        return {"commit": commit or None, "dirty": bool(dirty)}
-    except (OSError, subprocess.SubprocessError):
-        return {"commit": None, "dirty": None}
-
-
-def environment_info() -> dict:
-    """Versions of the stack and the device(s) jax uses."""
-    import jax
-
-    versions = {"python": platform.python_version()}
-    for pkg in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax", "optax", "orbax-checkpoint",
-                "numpy", "tensorboardX", "jax-cuda12-plugin"):
-        try:
-            versions[pkg] = importlib.metadata.version(pkg)
-        except importlib.metadata.PackageNotFoundError:
-            pass
-    devices = jax.local_devices()
-    return {
-        "versions": versions,
-        "device": {"platform": devices[0].platform, "kind": devices[0].device_kind, "count": len(devices),
-                   "backend": jax.default_backend()},
-        "host": socket.gethostname(),
-        "git": _git_commit(),
-    }
 
 
 # ----------------------------------------------------------------------------------- metrics ---
@@ -393,7 +356,7 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
     for p in run_io.remove_stale_tmp_files(out):  # a killed run's half-written files
         _log(f"removed {p}, left by a killed writer")
     resuming = state.start_update > 0
-    env_info = environment_info()
+    env_info = provenance.environment_info()
     sessions = list((state.previous or {}).get("sessions", []))
     session = len(sessions)
     sessions.append({"started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "resumed_from_update": state.start_update,
