@@ -162,6 +162,6 @@ def write_warm_start(out_dir: str | Path, params: Any, network: networks.Network
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     networks.write_params(out, params, "imitation", 0, network, env_config, int(np.shape(params[0].mean)[0]),
-                       len(env_lib.gait.POLICY_PARAM_NAMES))
+                          len(env_lib.gait.POLICY_PARAM_NAMES))
     run_io.write_json(out / "warm_start.json", {"written_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **info})
     return out
