@@ -12,7 +12,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = r"""
 import json, sys
 import jax, numpy as np
-from op3mjx.algos import ALGORITHMS, probe
+from op3mjx.algos import ALGORITHMS, devices, probe
 assert jax.local_device_count() == 2, jax.devices()
 algo, ckpt = sys.argv[1], sys.argv[2]
 out = {}
@@ -22,6 +22,14 @@ if algo == "ppo":  # the size check needs no compilation
         out["odd"] = "no error"
     except ValueError as e:
         out["odd"] = str(e)
+    same = devices.to_devices(devices.replicate({"w": np.arange(3.0)}, 2), jax.local_devices())
+    devices.assert_replicated(same)
+    out["unreplicated"] = devices.unreplicate(same)["w"].tolist()
+    try:
+        devices.assert_replicated({"w": devices.to_devices(np.array([[0.0], [1.0]]), jax.local_devices())})
+        out["diverged"] = "no error"
+    except RuntimeError as e:
+        out["diverged"] = str(e)
 if algo == "a2c":  # domain randomisation (brax's randomization_fn) on 2 devices
     _, p_dr, h_dr = probe.train_probe("a2c", 2 * 8 * 5, num_envs=8, num_evals=1,
                                       randomization_fn=probe.randomize_step_size)
@@ -61,5 +69,7 @@ def test_train_each_algorithm_on_two_devices(tmp_path):
         assert sorted(os.listdir(tmp_path / algo)) == ["1", "2"]
         if algo == "ppo":
             assert "not divisible by the number of devices (2)" in r["odd"]
+            assert r["unreplicated"] == [0.0, 1.0, 2.0]
+            assert "diverged across devices at ['w']" in r["diverged"], r["diverged"]
         if algo == "a2c":
             assert r["dr"]["finite"] and r["dr"]["hist"][-1][:2] == [80, 2], r["dr"]

@@ -13,10 +13,10 @@ Units / sizes.  One update = one rollout of ``unroll_length`` env steps in
 each of ``num_envs`` envs (``num_envs * unroll_length * action_repeat`` env
 steps, counted in ``env_steps``) followed by the algorithm's update.
 ``num_updates = ceil(num_timesteps / steps_per_update)``.  Envs are split
-evenly over the local devices (``jax.pmap``, axis ``'i'``); the learner
+evenly over the local devices (``jax.pmap``, axis ``'i'``; transfers in ``op3mjx.algos.devices``); the learner
 state is replicated and kept identical by ``pmean``-ed gradients / FVPs.
 
-Structure.  ``_training_step`` (one update: ``acting.generate_unroll`` with
+Structure.  ``training_step`` (one update: ``acting.generate_unroll`` with
 brax's policy, normaliser update, ``algorithm.update``) is a plain function;
 ``training_chunk`` runs it ``n`` times in a ``lax.fori_loop`` whose trip
 count is a traced argument, so the pmapped chunk is compiled ONCE for any
@@ -72,11 +72,11 @@ import numpy as np
 from op3mjx.algos import a2c as a2c_lib
 from op3mjx.algos import base
 from op3mjx.algos import checkpoint as ckpt_lib
+from op3mjx.algos import devices as devices_lib
 from op3mjx.algos import ppo as ppo_lib
 from op3mjx.algos import trpo as trpo_lib
 from op3mjx.algos.compat import ensure_brax_compat
-
-AXIS = "i"
+from op3mjx.algos.devices import AXIS
 
 ALGORITHM_SPECS: Dict[str, base.Algorithm] = {
     "ppo": ppo_lib.ALGORITHM,
@@ -194,44 +194,7 @@ def training_chunk(step_fn, zeros, ts: TrainState, env_state: State,
     return ts, env_state, msum, ssum
 
 
-# ------------------------------------------------------------ host utils ---
-
-def _unreplicate(tree):
-    """Host numpy copy of device 0's slice of a pmapped pytree."""
-    return jax.tree_util.tree_map(
-        lambda x: np.asarray(x.addressable_shards[0].data)[0], tree)
-
-
-def _assert_replicated(tree):
-    """All devices hold bitwise-identical learner state (pmean worked)."""
-    for path, x in jax.tree_util.tree_flatten_with_path(tree)[0]:
-        shards = [np.asarray(s.data) for s in x.addressable_shards]
-        for other in shards[1:]:
-            if not np.array_equal(shards[0], other, equal_nan=True):
-                raise RuntimeError(
-                    f"learner state diverged across devices at "
-                    f"{jax.tree_util.keystr(path)}")
-
-
-def _host(tree):
-    """Host numpy copy (numpy arrays carry no weak type: no recompiles)."""
-    return jax.tree_util.tree_map(np.asarray, jax.device_get(tree))
-
-
-def _replicate(tree, n: int):
-    return jax.tree_util.tree_map(
-        lambda x: np.ascontiguousarray(np.broadcast_to(x[None], (n,) + x.shape)),
-        tree)
-
-
-def _to_devices(tree, devices):
-    """Host ``[ndev, ...]`` arrays -> device arrays split along axis 0 with the sharding pmap's outputs
-    have. pmap keys its compile cache on the input sharding, so feeding it host arrays first and its own
-    outputs afterwards compiles the chunk twice (minutes on a GPU)."""
-    sharding = jax.sharding.NamedSharding(jax.sharding.Mesh(np.array(devices), (AXIS,)),
-                                          jax.sharding.PartitionSpec(AXIS))
-    return jax.device_put(tree, sharding)
-
+# ------------------------------------------------------------- schedule ---
 
 BUDGET_CHUNKS = 50  # with a time budget, the host loop stops at least this often over a run
 
@@ -444,7 +407,7 @@ def train(
             normalizer_params=normalizer_params,
             update_step=jnp.zeros((), jnp.int32), key=key_train)
 
-    ts_host = _host(init_train_state(key_policy, key_value, key_train))
+    ts_host = devices_lib.to_host(init_train_state(key_policy, key_value, key_train))
     if init_mean_action is not None:
         init_params = base.with_constant_mean(_inference_params(ts_host), init_mean_action)
     if init_std is not None:
@@ -452,7 +415,7 @@ def train(
             _inference_params(ts_host) if init_params is None else init_params, init_std)
     if init_params is not None:
         ts_host = _warm_start(algorithm, config, ts_host, init_params)
-    env_host = _merge_envs(env_state)
+    env_host = devices_lib.merge_envs(env_state)
     del env_state
 
     meta = dict(
@@ -517,19 +480,7 @@ def _warm_start(algorithm, config, ts: TrainState, init_params) -> TrainState:
         lambda g, w: np.asarray(g, dtype=np.asarray(w).dtype), init_params, new)
     params = ppo_losses.PPONetworkParams(policy=policy, value=value)
     return ts.replace(params=params, normalizer_params=normalizer,
-                      opt_state=_host(algorithm.init_opt_state(config, params, normalizer)))
-
-
-def _merge_envs(env_dev):
-    """[devices, envs/device, ...] device arrays -> host [num_envs, ...]."""
-    return jax.tree_util.tree_map(
-        lambda x: np.asarray(x).reshape((x.shape[0] * x.shape[1],) + x.shape[2:]),
-        jax.device_get(env_dev))
-
-
-def _split_envs(env_host, ndev: int):
-    return jax.tree_util.tree_map(
-        lambda x: x.reshape((ndev, x.shape[0] // ndev) + x.shape[1:]), env_host)
+                      opt_state=devices_lib.to_host(algorithm.init_opt_state(config, params, normalizer)))
 
 
 def _restore_or_fresh(checkpointer, resume: bool, ts_host, env_host, meta):
@@ -590,7 +541,7 @@ def _host_loop(step_fn, devices, ts_host, env_host, total_updates: int,
     """Run chunks up to ``total_updates`` (or ``time_budget_s`` after ``t_begin``); checkpoint / eval / report."""
     ndev = len(devices)
     start = int(ts_host.update_step)
-    ts_dev, env_dev = _to_devices((_replicate(ts_host, ndev), _split_envs(env_host, ndev)), devices)
+    ts_dev, env_dev = devices_lib.to_devices((devices_lib.replicate(ts_host, ndev), devices_lib.split_envs(env_host, ndev)), devices)
     # Metric structure (tracing only, no compile) for the chunk's zero sums.
     out_shape = jax.eval_shape(
         jax.pmap(step_fn, axis_name=AXIS, devices=devices), (ts_dev, env_dev))
@@ -618,12 +569,12 @@ def _host_loop(step_fn, devices, ts_host, env_host, total_updates: int,
         t0 = time.time()
         ts_dev, env_dev, msum, ssum = chunk(
             ts_dev, env_dev, np.full((ndev,), n, np.int32))
-        msum, ssum = _unreplicate((msum, ssum))
+        msum, ssum = devices_lib.unreplicate((msum, ssum))
         dt = time.time() - t0
         walltime += dt
         current = boundary
         env_steps = current * steps_per_update
-        ts_host = _unreplicate(ts_dev)
+        ts_host = devices_lib.unreplicate(ts_dev)
         if int(ts_host.update_step) != current:  # cheap invariant
             raise RuntimeError(f"update_step {int(ts_host.update_step)} != {current}")
         metrics = _chunk_metrics(msum, ssum, n, dt, steps_per_update, walltime)
@@ -642,7 +593,7 @@ def _host_loop(step_fn, devices, ts_host, env_host, total_updates: int,
         if checkpointer is not None and (over_budget or _checkpoint_due(
                 current, total_updates, eval_points, checkpoint_every)):
             checkpointer.save(current, {"train_state": ts_host,
-                                        "env_state": _merge_envs(env_dev)},
+                                        "env_state": devices_lib.merge_envs(env_dev)},
                               dict(meta, update_step=current, env_steps=env_steps))
         if over_budget:
             logging.info("time budget of %.0f s reached at update %d of %d",
@@ -650,7 +601,7 @@ def _host_loop(step_fn, devices, ts_host, env_host, total_updates: int,
             break
 
     if boundaries:
-        _assert_replicated(ts_dev)
+        devices_lib.assert_replicated(ts_dev)
     return ts_host, metrics
 
 
