@@ -559,6 +559,8 @@ WARM_POLICY = REPO / "assets" / "policies" / "ppo_paper_x4_warm"
     ("clone_paper_x4", "imitation", scene.SimConfig(), 12),
     # 10 PPO updates from that clone: 117/128, 12 of these 16
     ("ppo_paper_x4_dagger3", "ppo", scene.SimConfig(), 10),
+    # 46 PPO updates of 4096 envs on an H100 from that clone: 122/128, 16 of these 16
+    ("ppo_paper_x4_gpu", "ppo", scene.SimConfig(), 13),
 ])
 def test_shipped_staircase_policy_crosses_paper_x4_in_native_mujoco(name, algo, sim, min_crossed):
     """Each shipped `paper_x4` policy (trained in MJX) runs in the physics it was made in and crosses the x4
