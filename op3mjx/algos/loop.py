@@ -13,8 +13,9 @@ Units / sizes.  One update = one rollout of ``unroll_length`` env steps in
 each of ``num_envs`` envs (``num_envs * unroll_length * action_repeat`` env
 steps, counted in ``env_steps``) followed by the algorithm's update.
 ``num_updates = ceil(num_timesteps / steps_per_update)``.  Envs are split
-evenly over the local devices (``jax.pmap``, axis ``'i'``; transfers in ``op3mjx.algos.devices``); the learner
-state is replicated and kept identical by ``pmean``-ed gradients / FVPs.
+evenly over the local devices (``jax.pmap``, axis ``'i'``); the learner
+state is replicated and kept identical by ``pmean``-ed gradients / FVPs
+(host <-> device moves: ``op3mjx.algos.devices``).
 
 Structure.  ``training_step`` (one update: ``acting.generate_unroll`` with
 brax's policy, normaliser update, ``algorithm.update``) is a plain function;
@@ -541,7 +542,8 @@ def _host_loop(step_fn, devices, ts_host, env_host, total_updates: int,
     """Run chunks up to ``total_updates`` (or ``time_budget_s`` after ``t_begin``); checkpoint / eval / report."""
     ndev = len(devices)
     start = int(ts_host.update_step)
-    ts_dev, env_dev = devices_lib.to_devices((devices_lib.replicate(ts_host, ndev), devices_lib.split_envs(env_host, ndev)), devices)
+    ts_dev, env_dev = devices_lib.to_devices(
+        (devices_lib.replicate(ts_host, ndev), devices_lib.split_envs(env_host, ndev)), devices)
     # Metric structure (tracing only, no compile) for the chunk's zero sums.
     out_shape = jax.eval_shape(
         jax.pmap(step_fn, axis_name=AXIS, devices=devices), (ts_dev, env_dev))
