@@ -16,7 +16,7 @@ from op3mjx.algos import ALGORITHMS, devices, probe
 assert jax.local_device_count() == 2, jax.devices()
 algo, ckpt = sys.argv[1], sys.argv[2]
 out = {}
-if algo == "ppo":  # the size check needs no compilation
+if algo == "ppo":  # checks that compile nothing: the env-count check and the host <-> device moves
     try:
         probe.train_probe("ppo", 1000, num_envs=7)
         out["odd"] = "no error"
