@@ -33,7 +33,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from op3mjx import run_io, scenarios, scene
+from op3mjx import provenance, run_io, scenarios, scene
 
 HELDOUT_PERMUTATIONS = 2
 HELDOUT_SCALES = (0.5, 1.5)
@@ -214,6 +214,7 @@ def run(subject: Subject, scenario_names: Sequence[str], episodes: int = 128, se
     rows = [] if previous is None else [r for r in resumable_rows(previous, head) if r["case"] in wanted]
     for r in rows:
         r.setdefault("device", previous.get("device"))
+    versions = provenance.package_versions()  # of this run (a resumed report's earlier rows may differ)
     earlier_wall_s = 0.0 if previous is None else float(previous.get("wall_s", 0.0))
     t_start = time.time()
     if rows:
@@ -221,7 +222,8 @@ def run(subject: Subject, scenario_names: Sequence[str], episodes: int = 128, se
 
     def report(complete: bool) -> dict:
         devices = sorted({r.get("device", device_name) for r in rows} | {device_name})
-        return dict(head, device=", ".join(devices), created_at=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        return dict(head, device=", ".join(devices), versions=versions,
+                    created_at=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                     wall_s=round(earlier_wall_s + time.time() - t_start, 1), complete=complete,
                     rows=sorted(rows, key=lambda r: wanted.index(r["case"])))
 

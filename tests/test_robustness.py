@@ -1,6 +1,7 @@
 """The robustness report CLI on the committed policy (tiny: one scenario, one held-out terrain, 2 episodes
 of 2 gait steps) and its input errors."""
 
+import importlib.metadata
 import json
 from pathlib import Path
 
@@ -56,6 +57,7 @@ def test_report_for_the_committed_policy(tmp_path, capsys, monkeypatch):
     assert [(len(r["rows"]), r["complete"]) for r, _ in written] == [(1, False), (2, True)]
     assert "PARTIAL" in written[0][1] and "PARTIAL" not in md and report["complete"] is True
     assert all(r["device"] == report["device"] for r in report["rows"])
+    assert report["versions"]["mujoco-mjx"] == importlib.metadata.version("mujoco-mjx")
 
     # The folder now holds a report: a rerun must say what to do with it.
     args = [str(POLICY), "--scenarios", "turn_left", "--episodes", "2", "--steps", "2", "--heldout", "1",

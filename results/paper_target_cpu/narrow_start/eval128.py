@@ -10,8 +10,10 @@ from pathlib import Path
 import jax, jax.numpy as jnp, numpy as np
 from op3mjx import env as env_lib, networks, rollout
 
-opts = dict(a[2:].split("=", 1) for a in sys.argv[1:] if a.startswith("--"))
+opts = dict(a[2:].partition("=")[::2] for a in sys.argv[1:] if a.startswith("--"))
 args = [a for a in sys.argv[1:] if not a.startswith("--")]
+if set(opts) - {"seed", "out"} or "" in opts.values():
+    sys.exit(f"options are --seed=N and --out=PATH, got {sorted(opts)}\n{__doc__}")
 seed = int(opts.get("seed", 20240601))
 path = Path(opts["out"]) if "out" in opts else Path(__file__).with_name("eval128.json")
 out = json.loads(path.read_text()) if path.exists() else {
