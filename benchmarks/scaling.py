@@ -120,6 +120,8 @@ def main(argv: list[str] | None = None) -> None:
             2 ** i for i in range(jax.local_device_count().bit_length())]
     if any(n <= 0 for n in args.num_envs + args.devices) or min(args.envs_per_device, args.env_steps, args.repeats) <= 0:
         parser.error("--num-envs, --devices, --envs-per-device, --env-steps and --repeats must be positive")
+    if not args.num_envs and not args.devices:
+        parser.error("nothing to measure: --num-envs and --devices are both empty")
     env = env_lib.make_env(args.terrain, args.preprocess)
 
     if args.child_out:
@@ -129,17 +131,25 @@ def main(argv: list[str] | None = None) -> None:
         Path(args.child_out).write_text(json.dumps({**row, "info": info}))
         return
 
-    rows = [measure(env, "num_envs", jax.devices()[:1], n, args.env_steps, args.repeats)
-            for n in sorted(set(args.num_envs))]
-    for n in sorted(set(args.devices)):
-        # simulating: a count this CPU process already has runs here (same programs as the num_envs rows)
-        here = not args.simulate_host_devices or (info["platform"] == "cpu" and n <= jax.local_device_count())
-        rows.append(device_sweep_row(env, args, n) if here else simulated_device_row(args, n))
-    add_speedups(rows)
     config = {"terrain": args.terrain, "preprocess": args.preprocess, "env_steps": args.env_steps,
               "physics_steps_per_env_step": env_throughput.PHYSICS_STEPS_PER_ENV_STEP, "repeats": args.repeats,
               "envs_per_device": args.envs_per_device, "simulated_host_devices": args.simulate_host_devices}
-    path = common.write_results("scaling", info, rows, COLUMNS, out_dir=Path(args.out), extra={"config": config})
+
+    def write(rows: list[dict[str, Any]], complete: bool) -> Path:
+        add_speedups(rows)
+        return common.write_results("scaling", info, rows, COLUMNS, out_dir=Path(args.out),
+                                    extra={"config": config}, complete=complete)
+
+    plan = [("num_envs", n) for n in sorted(set(args.num_envs))] + [("devices", n) for n in sorted(set(args.devices))]
+    rows: list[dict[str, Any]] = []
+    for i, (sweep, n) in enumerate(plan):
+        if sweep == "num_envs":
+            rows.append(measure(env, "num_envs", jax.devices()[:1], n, args.env_steps, args.repeats))
+        else:
+            # simulating: a count this CPU process already has runs here (same programs as the num_envs rows)
+            here = not args.simulate_host_devices or (info["platform"] == "cpu" and n <= jax.local_device_count())
+            rows.append(device_sweep_row(env, args, n) if here else simulated_device_row(args, n))
+        path = write(rows, complete=i == len(plan) - 1)  # after every row: a run cut short keeps its rows
     print(f"wrote {path}")
 
 

@@ -393,7 +393,7 @@ def run_baseline(out: Path, run_config, eval_episodes: int, eval_seed: int) -> d
     run_config: a cell's op3mjx.run_config.RunConfig (raw preprocessing): its env, and its policy network with zeroed
     weights as the policy, so the evaluation is the same compiled program as that cell's own."""
     from op3mjx import env as env_lib
-    from op3mjx import networks, rollout
+    from op3mjx import networks, provenance, rollout
     from op3mjx.run_config import validate
     t0 = time.time()
     plan = validate(run_config)
@@ -406,7 +406,7 @@ def run_baseline(out: Path, run_config, eval_episodes: int, eval_seed: int) -> d
     run_io.atomic_write_bytes(rec, result.episode_record_npz())
     summary = {"policy": "default gait (action 0)", "eval": result.summary(), "eval_episodes": eval_episodes,
                "eval_seed": eval_seed, "env_config": env_config, "eval_time_s": time.time() - t0,
-               "records": str(rec.relative_to(out))}
+               "records": str(rec.relative_to(out)), "device": provenance.environment_info()["device"]}
     run_io.write_json(out / BASELINE_FILE, summary)
     run_io.write_json(rec.with_suffix(".json"), summary)
     return summary
@@ -467,7 +467,7 @@ def cell_row(cell: Cell, out: Path) -> dict | None:
             "training_time_s": s.get("training_time_s"), "env_steps": s.get("env_steps"),
             "env_steps_per_s": s.get("env_steps_per_s"), "eval_episodes": s.get("eval_episodes"),
             "eval_seed": s.get("eval_seed"), "terrain": s.get("terrain"),
-            "run_dir": os.path.relpath(cell.run_config.out_dir, out)}
+            "run_dir": os.path.relpath(cell.run_config.out_dir, out), "device": (s.get("device") or {}).get("kind")}
 
 
 def baseline_row(out: Path, settings: dict) -> dict | None:
@@ -480,7 +480,8 @@ def baseline_row(out: Path, settings: dict) -> dict | None:
             **{k: ev.get(k) for k in (*tables.ACC_COLUMNS, "success_rate", "fall_rate", "mean_return",
                                       "mean_distance_m", "mean_length_steps")},
             "training_time_s": 0.0, "env_steps": 0, "env_steps_per_s": None, "eval_episodes": b["eval_episodes"],
-            "eval_seed": b["eval_seed"], "terrain": settings["terrain"], "run_dir": BASELINE_FILE}
+            "eval_seed": b["eval_seed"], "terrain": settings["terrain"], "run_dir": BASELINE_FILE,
+            "device": (b.get("device") or {}).get("kind")}
 
 
 def write_summaries(plan: Plan, config: dict) -> list[dict]:

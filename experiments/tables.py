@@ -40,9 +40,9 @@ ACC_COLUMNS = ("acc_std_x", "acc_std_y", "acc_std_z", "acc_std_avg")
 SUMMARY_COLUMNS = (
     "algo", "preprocess", "seed", *ACC_COLUMNS, "success_rate", "fall_rate", "mean_return", "mean_distance_m",
     "mean_length_steps", "training_time_s", "env_steps", "env_steps_per_s", "eval_episodes", "eval_seed",
-    "terrain", "run_dir",
+    "terrain", "run_dir", "device",
 )
-NUMERIC_COLUMNS = tuple(c for c in SUMMARY_COLUMNS if c not in ("algo", "preprocess", "run_dir", "terrain"))
+NUMERIC_COLUMNS = tuple(c for c in SUMMARY_COLUMNS if c not in ("algo", "preprocess", "run_dir", "terrain", "device"))
 # extra columns of the markdown tables (the paper has none of these): (column, header, digits)
 EXTRA_COLUMNS = (("success_rate", "Success rate", 2), ("mean_return", "Mean return", 2),
                  ("mean_distance_m", "Distance (m)", 3), ("training_time_s", "Training time (s)", 0))
@@ -306,6 +306,20 @@ TABLE_HEADER = ("Method", "Acc (x)", "Acc (y)", "Acc (z)", "Average", *(h for _,
                 "Paper Acc (x)", "Paper Acc (y)", "Paper Acc (z)", "Paper Average")
 
 
+def devices_line(rows: Sequence[Mapping[str, Any]], written_on: Mapping[str, Any] | None) -> str:
+    """Which device each row was trained and evaluated on (a sweep resumed on other machines mixes them),
+    and the one this summary was written on."""
+    by_device: dict[str, list[str]] = {}
+    for r in rows:
+        label = "the baseline" if is_baseline(r) else f"{r['algo']}/{r['preprocess']} s{r['seed']}"
+        by_device.setdefault(r.get("device") or "not recorded", []).append(label)
+    parts = [f"{device} ({', '.join(labels)})" for device, labels in by_device.items()]
+    line = "Devices: " + ("; ".join(parts) if parts else "no rows yet")
+    if written_on:
+        line += f". This summary was written on {written_on.get('kind')} ({written_on.get('platform')})"
+    return line + "."
+
+
 def build_markdown(rows: Sequence[Mapping[str, Any]], meta: Mapping[str, Any] | None = None) -> str:
     """summary.md from summary.csv's rows; `meta` (the sweep's config.json) adds the settings block."""
     meta = dict(meta or {})
@@ -329,9 +343,7 @@ def build_markdown(rows: Sequence[Mapping[str, Any]], meta: Mapping[str, Any] | 
         lines += ["Settings: " + ", ".join(f"{k} = {v}" for k, v in shown.items() if v is not None) + "."]
         if meta.get("command"):
             lines += [f"Rerun: `{meta['command']}`."]
-        if meta.get("device"):
-            d = meta["device"]
-            lines += [f"Device: {d.get('platform')} ({d.get('kind')}) x {d.get('count')}."]
+        lines += [devices_line(rows, meta.get("device"))]
         lines += [""]
     lines += ["Std of trunk acceleration (m/s^2) over each held evaluation episode (the same episodes for every "
               "cell), averaged over the episodes; Average = mean of x, y, z. Each entry: mean ± 95% CI over seeds "

@@ -101,6 +101,25 @@ def test_scaling(tmp_path, compile_cache):
     assert two["efficiency"] == pytest.approx(two["speedup"] / 2)
 
 
+def test_scaling_keeps_the_rows_of_a_run_cut_short(tmp_path, monkeypatch):
+    """A run killed at its second row (a device call's time limit) still leaves the first row on disk."""
+    calls = []
+
+    def fake_measure(env, sweep, devices, num_envs, env_steps, repeats):
+        calls.append(num_envs)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # what `timeout --signal=INT` delivers
+        return {"sweep": sweep, "num_devices": 1, "num_envs": num_envs, "status": "ok", "physics_steps_per_s": 5.0}
+
+    monkeypatch.setattr(scaling, "measure", fake_measure)
+    with pytest.raises(KeyboardInterrupt):
+        scaling.main(["--num-envs", "2", "4", "--devices", "--out", str(tmp_path)])
+    (path,) = tmp_path.glob("*_scaling.json")
+    result = json.loads(path.read_text())
+    assert calls == [2, 4] and [r["num_envs"] for r in result["rows"]] == [2]
+    assert result["complete"] is False and "PARTIAL" in path.with_suffix(".md").read_text()
+
+
 def test_train_throughput(tmp_path, compile_cache):
     result = run_script("train_throughput", ["--algos", "a2c", "--num-envs", "2", "--chunks", "3",
                                              "--preprocess", "raw", "--sim", "iterations=1,eulerdamp=0"],
@@ -118,6 +137,7 @@ def test_train_throughput(tmp_path, compile_cache):
     (env_throughput, ["--num-envs", "0"], "--num-envs must be positive"),
     (env_throughput, ["--env-steps", "0"], "--env-steps and --repeats must be positive"),
     (scaling, ["--envs-per-device", "0"], "must be positive"),
+    (scaling, ["--num-envs", "--devices"], "nothing to measure"),
     (profile_env_step, ["--num-envs", "0"], "--num-envs must be positive"),
     (train_throughput, ["--algos", "a2c", "--num-envs", "2", "--timesteps", "10"], "--timesteps 10 is too few"),
     (train_throughput, ["--chunks", "2"], "--chunks >= 3"),

@@ -114,14 +114,19 @@ def test_table_writer_puts_numbers_in_the_right_cells(tmp_path):
         {**_row("default_gait", "none", None, 9.0, 8.0, 7.0, success=0.0, ret=-3.0, dist=0.25, time=0.0),
          "run_dir": "baseline.json"},
     ]
+    for r, device in zip(rows, ["NVIDIA H200", "NVIDIA H100 80GB HBM3", "NVIDIA H200", None, "NVIDIA H200"]):
+        r["device"] = device  # a sweep resumed on other machines
     path = tmp_path / "summary.csv"
     tables.write_summary_csv(path, rows)
     back = tables.read_summary_csv(path)
     assert [r["algo"] for r in back] == ["ppo", "ppo", "ppo", "trpo", "default_gait"]
     assert back[0]["seed"] == 0 and back[4]["seed"] is None and back[1]["acc_std_x"] == 1.2
-    md = tables.build_markdown(back, {"preset": "cpu", "small_scale": True,
+    assert back[1]["device"] == "NVIDIA H100 80GB HBM3" and back[3]["device"] == ""
+    md = tables.build_markdown(back, {"preset": "cpu", "small_scale": True, "device": {"platform": "cpu", "kind": "cpu"},
                                       "settings": {"terrain": "paper", "num_envs": 4}, "grid": {"seeds": [0, 1]}})
     assert "NOT the paper-scale result" in md
+    assert ("Devices: NVIDIA H200 (ppo/raw s0, ppo/wavelet s0, the baseline); NVIDIA H100 80GB HBM3 (ppo/raw s1); "
+            "not recorded (trpo/fuzzy_b s3). This summary was written on cpu (cpu).") in md.splitlines()
     header = [c.strip() for c in tables.TABLE_HEADER]
     ppo = _md_table(md, "PPO")
     col = {h: i - 1 for i, h in enumerate(header)}
@@ -346,6 +351,7 @@ def test_sweep_writes_every_output(killed_and_resumed):
         for k in (*tables.ACC_COLUMNS, "success_rate", "mean_return", "mean_distance_m"):
             assert r[k] is not None and math.isfinite(r[k]), (r, k)
         assert r["acc_std_avg"] == pytest.approx((r["acc_std_x"] + r["acc_std_y"] + r["acc_std_z"]) / 3, rel=1e-5)
+        assert r["device"] == "cpu"  # where each row was trained and evaluated
     for r in rows[1:]:
         summary = json.loads((out / r["run_dir"] / "summary.json").read_text())
         assert r["acc_std_z"] == pytest.approx(summary["eval"]["acc_std_z"])
