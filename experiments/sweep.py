@@ -36,7 +36,7 @@ the latest command's grid). A live sweep holds OUT/.sweep.lock; a second one in 
 
 Outputs in OUT (default results/sweep_<preset>/):
   config.json     settings, grid, the command line, preset, versions (jax, mujoco, brax, ...), device
-  summary.csv     one row per cell and seed (+ the default_gait baseline row)
+  summary.csv     one row per cell and seed (+ the default_gait baseline row), each with the device it ran on
   summary.md      Tables 3-5 in the paper's format with our extra columns, the paper's numbers side by
                   side, and each of the paper's claims marked reproduced / not reproduced / inconclusive
   figures/*.png   reward curves, acceleration records before/after training, gait parameters, success
