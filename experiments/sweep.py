@@ -4,6 +4,7 @@
     python -m experiments.sweep --preset paper        # the GPU-scale run (3 seeds, 8192 envs)
     python -m experiments.sweep --algos ppo,a2c --preprocess raw,wavelet --seeds 0,1 --preset smoke \\
         --out /tmp/sweep [--terrain paper] [--timesteps 64] [--num-envs 4] [--jobs 2] [--dry-run]
+    python -m experiments.sweep --preset paper --seeds 0 --out results/paper --report-only   # tables only
     python -m experiments.sweep --scenario vibrating   # every cell trains and evaluates in that scenario
 
 Each cell (algorithm, preprocessing, seed) is one `op3mjx.train.run` in OUT/cells/<algo>_<prep>_s<seed>/;
@@ -33,6 +34,8 @@ folder that holds a different sweep (other settings, the physics `scene.SimConfi
 written before 2026-12-20 ran in the old default) is refused; changing only the grid (algos, preprocess,
 seeds) in the same folder adds cells and reuses the finished ones (summary.csv/.md and the figures then cover
 the latest command's grid). A live sweep holds OUT/.sweep.lock; a second one in the same folder is refused.
+--report-only trains nothing: it rewrites summary.csv, summary.md and the figures from the cells finished in
+OUT (e.g. after copying in cells trained on other machines, or after a sweep cut before its figures).
 
 Outputs in OUT (default results/sweep_<preset>/):
   config.json     settings, grid, the command line, preset, versions (jax, mujoco, brax, ...), device
@@ -464,7 +467,7 @@ def cell_row(cell: Cell, out: Path) -> dict | None:
     return {"algo": cell.algo, "preprocess": cell.preprocess, "seed": cell.seed,
             **{k: ev.get(k) for k in (*tables.ACC_COLUMNS, "success_rate", "fall_rate", "mean_return",
                                       "mean_distance_m", "mean_length_steps")},
-            "training_time_s": s.get("training_time_s"), "env_steps": s.get("env_steps"),
+            "training_time_s": s.get("training_time_total_s", s.get("training_time_s")), "env_steps": s.get("env_steps"),
             "env_steps_per_s": s.get("env_steps_per_s"), "eval_episodes": s.get("eval_episodes"),
             "eval_seed": s.get("eval_seed"), "terrain": s.get("terrain"),
             "run_dir": os.path.relpath(cell.run_config.out_dir, out), "device": (s.get("device") or {}).get("kind")}
@@ -494,6 +497,44 @@ def write_summaries(plan: Plan, config: dict) -> list[dict]:
     tables.write_summary_csv(plan.out / SUMMARY_CSV, rows)
     run_io.atomic_write_text(plan.out / SUMMARY_MD, tables.build_markdown(rows, config))
     return rows
+
+
+def write_report(plan: Plan, config: dict, figures: bool, t0: float) -> list[dict]:
+    """summary.csv, summary.md and (if `figures`) figures/*.png from what is finished in plan.out."""
+    rows = write_summaries(plan, config)
+    paths = []
+    if figures:
+        from experiments import figures as figures_lib
+        paths = figures_lib.make_figures(plan.out, rows, config)
+    _log(f"wrote {plan.out / SUMMARY_CSV}, {plan.out / SUMMARY_MD}"
+         + (f" and {len(paths)} figures in {plan.out / FIGURES_DIR}" if paths else "")
+         + f" ({_fmt_s(time.time() - t0)})")
+    return rows
+
+
+def report_only(plan: Plan, figures: bool) -> int:
+    """--report-only: the report of the cells finished in plan.out, trained by this or other machines; trains
+    nothing and leaves config.json as it is. summary.md says where it was written and gives the command for
+    this folder."""
+    t0 = time.time()
+    try:
+        config = check_out_dir(plan.out, plan.settings)
+        if config is None:
+            raise SweepError(f"{plan.out} holds no sweep ({CONFIG_FILE} missing): nothing to report")
+        lock = acquire_lock(plan.out)
+    except SweepError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    try:
+        from op3mjx import provenance
+        here = {"device": provenance.environment_info()["device"],
+                "command": "python -m experiments.sweep " + shlex.join(to_argv(plan))}
+        rows = write_report(plan, {**config, **here}, figures=figures, t0=t0)
+    finally:
+        lock.unlink(missing_ok=True)
+    _log(f"report of {sum(not tables.is_baseline(r) for r in rows)} of {len(plan.cells)} cells "
+         f"(+ the baseline: {'yes' if any(tables.is_baseline(r) for r in rows) else 'not finished'}); nothing trained")
+    return 0
 
 
 def _cell_order(c: Cell):
@@ -733,6 +774,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "JAX_COMPILATION_CACHE_DIR takes precedence)")
     p.add_argument("--no-figures", action="store_true", help="skip the figures")
     p.add_argument("--dry-run", action="store_true", help="print the plan and exit (nothing is written)")
+    p.add_argument("--report-only", action="store_true",
+                   help="train nothing: rewrite summary.csv, summary.md and the figures from the cells finished "
+                        "in --out (a sweep of the same settings)")
     return p
 
 
@@ -803,6 +847,8 @@ def main(argv: list[str] | None = None) -> int:
         for c in plan.cells:
             _log(f"  {c.name}{' (+records)' if c.record else ''}: {c.run_config.out_dir}")
         return 0
+    if args.report_only:
+        return report_only(plan, figures=not args.no_figures)
     t0 = time.time()
     try:
         lock = acquire_lock(plan.out)
@@ -817,16 +863,9 @@ def main(argv: list[str] | None = None) -> int:
         raw_cfg = dataclasses.replace(plan.cells[0].run_config, preprocess="raw")
         validate(raw_cfg)  # bad settings fail here, before any worker starts
         failures = execute(plan, config, raw_cfg)  # the baseline: the cells' env and network, weights zeroed
-        rows = write_summaries(plan, config)
-        figures = []
-        if not args.no_figures:
-            from experiments import figures as figures_lib
-            figures = figures_lib.make_figures(plan.out, rows, config)
+        write_report(plan, config, figures=not args.no_figures, t0=t0)
     finally:
         lock.unlink(missing_ok=True)
-    _log(f"wrote {plan.out / SUMMARY_CSV}, {plan.out / SUMMARY_MD}"
-         + (f" and {len(figures)} figures in {plan.out / FIGURES_DIR}" if figures else "")
-         + f" ({_fmt_s(time.time() - t0)})")
     if plan.small_scale:
         _log(_banner(plan))
     if failures:

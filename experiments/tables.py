@@ -349,7 +349,8 @@ def build_markdown(rows: Sequence[Mapping[str, Any]], meta: Mapping[str, Any] | 
               "cell), averaged over the episodes; Average = mean of x, y, z. Each entry: mean ± 95% CI over seeds "
               "(t-distribution); one seed: the value alone. Success rate: fraction of evaluation episodes that "
               "crossed the finish line; mean return and distance (m) over the same episodes; training time "
-              "(s) of train.run (compiles included). Paper columns: the study's Tables 3-5.", ""]
+              "(s) of train.run over all of a cell's sessions (compiles included; work redone after a cut not "
+              "counted). Paper columns: the study's Tables 3-5.", ""]
     for algo in algos:
         num = paper.TABLE_NUMBERS.get(algo)
         title = f"Table {num} (ours). " if num else ""

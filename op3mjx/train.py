@@ -223,6 +223,18 @@ def _finite(x: Any) -> float | None:
     return x if math.isfinite(x) else None
 
 
+def training_time_over_sessions(rows: list[dict], session: int, this_session_s: float) -> float:
+    """Training time (s, compiles included) of the work a run kept: each earlier session's `session_time_s`
+    at its last metrics row kept on resume (what it did after its last checkpoint was redone, so it is not
+    counted) plus `this_session_s`, the time of session `session`."""
+    earlier: dict[str, float] = {}
+    for r in rows:
+        t = _finite(r.get("session_time_s"))
+        if str(r.get("session")) != str(session) and t is not None:
+            earlier[str(r["session"])] = max(earlier.get(str(r["session"]), 0.0), t)
+    return sum(earlier.values()) + this_session_s
+
+
 def _metrics_row(metrics: dict, env_steps: int, plan: Plan, session: int, session_time: float,
                  sps: float | None) -> dict:
     m = metrics
@@ -457,6 +469,7 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
         "sessions": session + 1, "resumed_from_env_steps": state.start_env_steps,
         "env_steps_this_session": trained,
         "training_time_s": train_time,
+        "training_time_total_s": training_time_over_sessions(rows, session, train_time),
         "env_steps_per_s": trained / train_time if train_time > 0 else None,
         "physics_steps_per_s": trained * PHYSICS_STEPS_PER_ENV_STEP / train_time if train_time > 0 else None,
         "env_steps_per_s_steady": steady,

@@ -14,6 +14,7 @@ import json
 import math
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -356,6 +357,8 @@ def test_sweep_writes_every_output(killed_and_resumed):
         summary = json.loads((out / r["run_dir"] / "summary.json").read_text())
         assert r["acc_std_z"] == pytest.approx(summary["eval"]["acc_std_z"])
         assert r["training_time_s"] > 0 and r["env_steps"] >= 32
+        # over all the cell's sessions: a resumed cell's time is more than its last session's
+        assert r["training_time_s"] == pytest.approx(summary["training_time_total_s"])
     md = (out / "summary.md").read_text()
     assert "## Table 3 (ours). PPO" in md and "## Table 5 (ours). A2C" in md and "## Claims of section 4.1" in md
     assert "0.831738" in md and "NOT the paper-scale result" in md
@@ -393,6 +396,32 @@ def test_rerun_of_a_finished_sweep_skips_everything(killed_and_resumed):
     assert (out / "baseline.json").stat().st_mtime_ns == base
     assert (out / "summary.csv").read_text() == csv_before
     assert elapsed < 0.5 * killed_and_resumed["resumed_time"] + 30, elapsed  # nothing trained or compiled
+
+
+def test_report_only_rewrites_the_report_and_trains_nothing(killed_and_resumed, tmp_path, capsys):
+    src = killed_and_resumed["out"]
+    out = tmp_path / "merged"  # as if the cells had been copied in from other machines
+    shutil.copytree(src, out, ignore=shutil.ignore_patterns("checkpoints", "tb"))
+    for name in ("summary.csv", "summary.md"):
+        (out / name).unlink()
+    shutil.rmtree(out / "figures")
+    stamps = {c: (out / "cells" / c / "summary.json").stat().st_mtime_ns for c in E2E_CELLS}
+    config_before = (out / "config.json").read_text()
+    assert sweep.main([*E2E_ARGS, "--out", str(out), "--report-only"]) == 0
+    log = capsys.readouterr().out
+    assert "report of 4 of 4 cells (+ the baseline: yes); nothing trained" in log and "started" not in log, log
+    assert (out / "summary.csv").read_text() == (src / "summary.csv").read_text()  # the same rows, same order
+    md = (out / "summary.md").read_text()
+    assert f"--out {out}`" in md and "This summary was written on cpu (cpu)." in md
+    assert _md_table(md, "PPO") == _md_table((src / "summary.md").read_text(), "PPO")
+    assert {p.name for p in (out / "figures").glob("*.png")} == {p.name for p in (src / "figures").glob("*.png")}
+    assert {c: (out / "cells" / c / "summary.json").stat().st_mtime_ns for c in E2E_CELLS} == stamps
+    assert (out / "config.json").read_text() == config_before and not (out / sweep.LOCK_FILE).exists()
+    # a folder with no sweep in it, or another sweep's, is a clear error
+    assert sweep.main([*E2E_ARGS, "--out", str(tmp_path / "empty"), "--report-only"]) == 2
+    assert "holds no sweep" in capsys.readouterr().err
+    assert sweep.main([*E2E_ARGS, "--timesteps", "48", "--out", str(out), "--report-only"]) == 2
+    assert "holds a different sweep" in capsys.readouterr().err
 
 
 def test_a_running_sweep_holds_its_folder(tmp_path, capsys):

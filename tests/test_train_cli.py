@@ -41,7 +41,8 @@ TINY = ["--algo", "ppo", "--preprocess", "raw", "--terrain", "flat", "--num-envs
         "--set", f"unroll_length={UNROLL}", "--set", "net.value_hidden_layer_sizes=32,32"]
 RUN_FILES = ("config.json", "metrics.csv", "summary.json", "params.msgpack", "policy.json", "policy_check.npz",
              "eval_record.npz")
-SUMMARY_KEYS = {"env_steps", "physics_steps", "requested_timesteps", "updates", "training_time_s", "env_steps_per_s",
+SUMMARY_KEYS = {"env_steps", "physics_steps", "requested_timesteps", "updates", "training_time_s",
+                "training_time_total_s", "env_steps_per_s",
                 "physics_steps_per_s", "env_steps_per_s_steady", "physics_steps_per_s_steady", "compile_time_s",
                 "time_to_first_progress_s", "eval", "eval_episodes", "eval_seed", "device", "sessions",
                 "resumed_from_env_steps", "final_train_metrics", "eval_time_s"}
@@ -100,6 +101,7 @@ def test_tiny_run_writes_the_run_dir(tiny_run):
     assert summary["env_steps"] == TIMESTEPS >= summary["requested_timesteps"] == TIMESTEPS
     assert summary["physics_steps"] == TIMESTEPS * 128 and summary["updates"] == UPDATES
     assert summary["sessions"] == 1 and summary["resumed_from_env_steps"] == 0
+    assert summary["training_time_total_s"] == summary["training_time_s"]
     for key in ("training_time_s", "env_steps_per_s", "physics_steps_per_s", "env_steps_per_s_steady",
                 "compile_time_s", "time_to_first_progress_s", "eval_time_s"):
         assert isinstance(summary[key], float) and math.isfinite(summary[key]) and summary[key] >= 0, key
@@ -446,6 +448,10 @@ def test_sigkill_then_resume_continues_the_run(tiny_run, tmp_path):
     rows = run_io.read_csv(out / "metrics.csv")  # rows past the checkpoint were dropped, then continued
     assert [int(r["env_steps"]) for r in rows] == list(range(PER_UPDATE, TIMESTEPS + 1, PER_UPDATE))
     assert [r["session"] for r in rows] == ["0"] * killed_at + ["1"] * (UPDATES - killed_at)
+    # the run's training time: the killed session's up to its checkpoint (the kept rows) plus the resumed one's
+    first = max(float(r["session_time_s"]) for r in rows if r["session"] == "0")
+    assert summary["training_time_total_s"] == pytest.approx(first + summary["training_time_s"])
+    assert summary["training_time_total_s"] > summary["training_time_s"]
     config = run_io.read_json(out / "config.json")
     assert [s["resumed_from_update"] for s in config["sessions"]] == [0, killed_at]
     # exact resume: the killed + resumed run ends with the straight run's params and eval
