@@ -357,7 +357,7 @@ def test_sweep_writes_every_output(killed_and_resumed):
         summary = json.loads((out / r["run_dir"] / "summary.json").read_text())
         assert r["acc_std_z"] == pytest.approx(summary["eval"]["acc_std_z"])
         assert r["training_time_s"] > 0 and r["env_steps"] >= 32
-        # over all the cell's sessions: a resumed cell's time is more than its last session's
+        # over all the cell's sessions (a resumed cell's is more than its last session's)
         assert r["training_time_s"] == pytest.approx(summary["training_time_total_s"])
     md = (out / "summary.md").read_text()
     assert "## Table 3 (ours). PPO" in md and "## Table 5 (ours). A2C" in md and "## Claims of section 4.1" in md
