@@ -172,8 +172,10 @@ def acc_figures(out: Path, before: Mapping | None, trained: list[dict], preps: S
             std = np.std(acc, axis=0) if len(acc) else np.full(3, np.nan)
             axes[0][j].set_title(f"{title}\n{_outcome(rec)}; std x/y/z = "
                                  f"{std[0]:.2f} / {std[1]:.2f} / {std[2]:.2f} m/s²", fontsize=9)
-        fig.suptitle(f"Trunk acceleration over evaluation episode 0, policy input: "
-                     f"{paper.METHOD_LABELS.get(prep, prep)} preprocessing (cf. the study's Figures 15-20)")
+        sep = " " if len(columns) > 1 else "\n"  # one column is too narrow for the title on one line
+        fig.suptitle(f"Trunk acceleration over evaluation episode 0,{sep}policy input: "
+                     f"{paper.METHOD_LABELS.get(prep, prep)} preprocessing{sep}(cf. the study's Figures 15-20)"
+                     + ("" if after else "\nno trained cell with this preprocessing yet"))
         fig.tight_layout()
         paths.append(_save(fig, out / "figures" / f"acc_{prep}.png"))
     return paths

@@ -1,0 +1,34 @@
+"""experiments.figures on synthetic records (no training): the acceleration figures' titles say what they show."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from experiments import figures
+
+
+def _record(steps: int, seed: int) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return {"acc": rng.normal(size=(steps, 128, 3)), "active": np.ones(steps), "gait": np.zeros((steps, 6)),
+            "success": np.array(False), "fell": np.array(True), "episode_return": np.array(-5.0)}
+
+
+def test_acc_figure_titles_name_what_is_missing(tmp_path, monkeypatch):
+    titles: dict[str, list[str]] = {}
+
+    def keep_titles(fig, path):
+        titles[path.name] = [fig._suptitle.get_text()] + [ax.get_title() for ax in fig.axes if ax.get_title()]
+        figures.plt.close(fig)
+        return path
+
+    monkeypatch.setattr(figures, "_save", keep_titles)
+    before = _record(4, 0)
+    trained = [{"algo": "ppo", "preprocess": "wavelet", "seed": 0, "rec": _record(3, 1)}]
+    paths = figures.acc_figures(tmp_path, before, trained, ["raw", "wavelet"])
+    assert [p.name for p in paths] == ["acc_raw.png", "acc_wavelet.png"]
+    raw, wavelet = titles["acc_raw.png"], titles["acc_wavelet.png"]
+    assert "no trained cell with this preprocessing yet" in raw[0] and len(raw) == 2  # before only
+    assert "no trained cell" not in wavelet[0] and len(wavelet) == 3
+    assert wavelet[2].startswith("After training: PPO + Wavelet (seed 0)\nfell, return -5.0")
+    std = np.std(before["acc"].reshape(-1, 3), axis=0)
+    assert f"std x/y/z = {std[0]:.2f} / {std[1]:.2f} / {std[2]:.2f}" in raw[1]
