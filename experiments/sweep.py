@@ -364,7 +364,7 @@ def write_config(plan: Plan, argv: list[str], env_vars: dict) -> dict:
         "format": FORMAT, "preset": plan.preset, "small_scale": plan.small_scale,
         "preset_description": PRESETS[plan.preset].description,
         "settings": plan.settings, "grid": plan.grid, "jobs": plan.jobs,
-        "command": "python -m experiments.sweep " + shlex.join(to_argv(plan)),
+        "command": rerun_command(plan),
         "cells": [c.name for c in plan.cells], "record_cells": [c.name for c in plan.cells if c.record],
         "baseline": "the untrained default gait (action 0 = every gait parameter at its default), "
                     "evaluated on the same held episodes",
@@ -373,6 +373,10 @@ def write_config(plan: Plan, argv: list[str], env_vars: dict) -> dict:
     plan.out.mkdir(parents=True, exist_ok=True)
     run_io.write_json(plan.out / CONFIG_FILE, config)
     return config
+
+
+def rerun_command(plan: Plan) -> str:
+    return "python -m experiments.sweep " + shlex.join(to_argv(plan))
 
 
 def to_argv(plan: Plan) -> list[str]:
@@ -528,7 +532,7 @@ def report_only(plan: Plan, figures: bool) -> int:
     try:
         from op3mjx import provenance
         here = {"device": provenance.environment_info()["device"],
-                "command": "python -m experiments.sweep " + shlex.join(to_argv(plan))}
+                "command": rerun_command(plan)}
         rows = write_report(plan, {**config, **here}, figures=figures, t0=t0)
     finally:
         lock.unlink(missing_ok=True)

@@ -17,7 +17,7 @@ def test_acc_figure_titles_name_what_is_missing(tmp_path, monkeypatch):
     titles: dict[str, list[str]] = {}
 
     def keep_titles(fig, path):
-        titles[path.name] = [fig._suptitle.get_text()] + [ax.get_title() for ax in fig.axes if ax.get_title()]
+        titles[path.name] = [fig.get_suptitle()] + [ax.get_title() for ax in fig.axes if ax.get_title()]
         figures.plt.close(fig)
         return path
 
