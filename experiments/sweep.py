@@ -35,7 +35,8 @@ written before 2026-12-20 ran in the old default) is refused; changing only the 
 seeds) in the same folder adds cells and reuses the finished ones (summary.csv/.md and the figures then cover
 the latest command's grid). A live sweep holds OUT/.sweep.lock; a second one in the same folder is refused.
 --report-only trains nothing: it rewrites summary.csv, summary.md and the figures from the cells finished in
-OUT (e.g. after copying in cells trained on other machines, or after a sweep cut before its figures).
+OUT (e.g. after a sweep cut before its figures). --merge-from DIR does the same after copying in the cells
+finished in DIR, a copy of the same sweep from another machine (cells cut there are left out).
 
 Outputs in OUT (default results/sweep_<preset>/):
   config.json     settings, grid, the command line, preset, versions (jax, mujoco, brax, ...), device
@@ -59,6 +60,7 @@ import importlib.util
 import json
 import os
 import shlex
+import shutil
 import sys
 import threading
 import time
@@ -516,10 +518,57 @@ def write_report(plan: Plan, config: dict, figures: bool, t0: float) -> list[dic
     return rows
 
 
-def report_only(plan: Plan, figures: bool) -> int:
+def _copy_atomic(src: Path, dst: Path) -> None:
+    run_io.atomic_write_bytes(dst, src.read_bytes())
+
+
+def merge_cells(plan: Plan, src: Path) -> list[str]:
+    """Copies into plan.out the cells of this grid that are finished in `src` (the same sweep run on another
+    machine, e.g. what a device call brought back) and not in plan.out, with their figure records, and the
+    baseline if plan.out has none. Left out: a cell of src without summary.json (cut mid-training), and every
+    cell's checkpoints/ and tb/. Each cell lands by a rename, so a kill leaves no half-copied cell that reads as
+    finished; an unfinished attempt in plan.out is replaced. Returns the names of the cells copied."""
+    from op3mjx.train import CHECKPOINT_SUBDIR, TB_DIR
+    if src.resolve() == plan.out.resolve():
+        raise SweepError(f"--merge-from {src} is --out itself")
+    if not (src / CONFIG_FILE).is_file():
+        raise SweepError(f"--merge-from {src} holds no sweep ({CONFIG_FILE} missing)")
+    check_out_dir(src, plan.settings)  # another sweep's cells would compare other things
+    copied = []
+    for cell in sorted(plan.cells, key=_cell_order):
+        there, here = src / CELLS_DIR / cell.name, Path(cell.run_config.out_dir)
+        if read_cell_summary(there) is None:
+            continue
+        if read_cell_summary(here) is not None:
+            _log(f"merge: {cell.name} is finished in both; kept {here}")
+            continue
+        tmp, old = here.with_name(f".{cell.name}.merging"), here.with_name(f".{cell.name}.replaced")
+        for leftover in (tmp, old):  # of a merge killed midway
+            shutil.rmtree(leftover, ignore_errors=True)
+        shutil.copytree(there, tmp, ignore=shutil.ignore_patterns(CHECKPOINT_SUBDIR, TB_DIR))
+        if here.exists():
+            os.replace(here, old)
+        os.replace(tmp, here)
+        shutil.rmtree(old, ignore_errors=True)
+        copied.append(cell.name)
+    records = [c.name for c in plan.cells if c.record and c.name in copied]  # records of the cells copied
+    baseline = not (plan.out / BASELINE_FILE).is_file() and (src / BASELINE_FILE).is_file()
+    (plan.out / RECORDS_DIR).mkdir(parents=True, exist_ok=True)
+    for name in records + [BASELINE_RECORD] * baseline:  # the .npz first: record_done() needs both
+        rec_here, rec_there = plan.out / RECORDS_DIR / f"{name}.json", src / RECORDS_DIR / f"{name}.json"
+        if record_done(rec_there):
+            _copy_atomic(rec_there.with_suffix(".npz"), rec_here.with_suffix(".npz"))
+            _copy_atomic(rec_there, rec_here)
+    if baseline:
+        _copy_atomic(src / BASELINE_FILE, plan.out / BASELINE_FILE)
+        copied.append("baseline")
+    return copied
+
+
+def report_only(plan: Plan, figures: bool, merge_from: Path | None = None) -> int:
     """--report-only: the report of the cells finished in plan.out, trained by this or other machines; trains
     nothing and leaves config.json as it is. summary.md says where it was written and gives the command for
-    this folder."""
+    this folder. --merge-from DIR: first copies in what merge_cells takes from DIR, and config.json notes it."""
     t0 = time.time()
     try:
         config = check_out_dir(plan.out, plan.settings)
@@ -530,6 +579,17 @@ def report_only(plan: Plan, figures: bool) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     try:
+        if merge_from is not None:
+            try:
+                copied = merge_cells(plan, merge_from)
+            except SweepError as e:
+                print(f"error: {e}", file=sys.stderr)
+                return 2
+            _log(f"merged from {merge_from}: {', '.join(copied) or 'nothing new'}")
+            if copied:
+                config = {**config, "merges": [*config.get("merges", []), {
+                    "at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "from": str(merge_from), "copied": copied}]}
+                run_io.write_json(plan.out / CONFIG_FILE, config)
         from op3mjx import provenance
         here = {"device": provenance.environment_info()["device"],
                 "command": rerun_command(plan)}
@@ -781,6 +841,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report-only", action="store_true",
                    help="train nothing: rewrite summary.csv, summary.md and the figures from the cells finished "
                         "in --out (a sweep of the same settings)")
+    p.add_argument("--merge-from", metavar="DIR",
+                   help="train nothing: copy into --out the cells finished in DIR (the same sweep run elsewhere, "
+                        "e.g. a device call's results; cut cells, checkpoints and the lock are left out), then "
+                        "rewrite the report as --report-only does")
     return p
 
 
@@ -851,8 +915,9 @@ def main(argv: list[str] | None = None) -> int:
         for c in plan.cells:
             _log(f"  {c.name}{' (+records)' if c.record else ''}: {c.run_config.out_dir}")
         return 0
-    if args.report_only:
-        return report_only(plan, figures=not args.no_figures)
+    if args.report_only or args.merge_from:
+        return report_only(plan, figures=not args.no_figures,
+                           merge_from=Path(args.merge_from) if args.merge_from else None)
     t0 = time.time()
     try:
         lock = acquire_lock(plan.out)

@@ -424,6 +424,49 @@ def test_report_only_rewrites_the_report_and_trains_nothing(killed_and_resumed, 
     assert "holds a different sweep" in capsys.readouterr().err
 
 
+def test_merge_from_copies_only_finished_cells_of_the_same_sweep(killed_and_resumed, tmp_path, capsys):
+    done = killed_and_resumed["out"]
+    src = tmp_path / "device"  # what a cut device call brings back: one cell trained halfway, a stale lock
+    shutil.copytree(done, src)
+    (src / "cells" / "a2c_wavelet_s0" / "summary.json").unlink()
+    (src / sweep.LOCK_FILE).write_text(str(os.getpid()))
+    out = tmp_path / "here"  # this machine's copy: one cell finished, one attempt unfinished, no baseline yet
+    (out / "cells").mkdir(parents=True)
+    shutil.copy(done / "config.json", out / "config.json")
+    shutil.copytree(done / "cells" / "ppo_raw_s0", out / "cells" / "ppo_raw_s0")
+    (out / "cells" / "ppo_wavelet_s0").mkdir()
+    (out / "cells" / "ppo_wavelet_s0" / "config.json").write_text("{}")
+    kept = (out / "cells" / "ppo_raw_s0" / "summary.json").stat().st_mtime_ns
+    assert sweep.main([*E2E_ARGS, "--out", str(out), "--merge-from", str(src)]) == 0
+    assert "merged from" in capsys.readouterr().out
+    for c in ("ppo_wavelet_s0", "a2c_raw_s0"):
+        assert (out / "cells" / c / "summary.json").read_text() == (done / "cells" / c / "summary.json").read_text()
+    assert (out / "cells" / "ppo_raw_s0" / "summary.json").stat().st_mtime_ns == kept
+    assert not (out / "cells" / "a2c_wavelet_s0").exists()  # cut there: nothing of it copied
+    for c in ("ppo_wavelet_s0", "a2c_raw_s0"):  # copied without what only a resume or TensorBoard needs
+        assert (done / "cells" / c / "tb").is_dir() and not (out / "cells" / c / "tb").exists()
+        assert _has_checkpoint(done / "cells" / c) and not (out / "cells" / c / "checkpoints").exists()
+    assert not list(out.rglob(".*.merging")) and not list(out.rglob(".*.replaced"))
+    assert (out / "records" / "ppo_wavelet_s0.npz").read_bytes() == (done / "records" / "ppo_wavelet_s0.npz").read_bytes()
+    assert not (out / "records" / "ppo_raw_s0.json").exists()  # not taken for a cell that was not copied
+    assert (out / "baseline.json").read_text() == (done / "baseline.json").read_text()
+    assert json.loads((out / "config.json").read_text())["merges"][-1]["copied"] == [
+        "ppo_wavelet_s0", "a2c_raw_s0", "baseline"]
+    expected = [r for r in tables.read_summary_csv(done / "summary.csv") if r["run_dir"] != "cells/a2c_wavelet_s0"]
+    assert tables.read_summary_csv(out / "summary.csv") == expected
+    assert not (out / sweep.LOCK_FILE).exists()
+    # again: nothing new; from another sweep's folder, a folder with no sweep, or --out itself: clear errors
+    assert sweep.main([*E2E_ARGS, "--out", str(out), "--merge-from", str(src), "--no-figures"]) == 0
+    assert "nothing new" in capsys.readouterr().out
+    cfg = json.loads((src / "config.json").read_text())
+    cfg["settings"]["timesteps"] += 16
+    (src / "config.json").write_text(json.dumps(cfg))
+    for bad, msg in ((src, "holds a different sweep"), (tmp_path / "none", "holds no sweep"), (out, "is --out itself")):
+        assert sweep.main([*E2E_ARGS, "--out", str(out), "--merge-from", str(bad)]) == 2
+        assert msg in capsys.readouterr().err
+    assert not (out / sweep.LOCK_FILE).exists()
+
+
 def test_a_running_sweep_holds_its_folder(tmp_path, capsys):
     out = tmp_path / "sw"
     out.mkdir()
