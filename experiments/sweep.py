@@ -473,7 +473,8 @@ def cell_row(cell: Cell, out: Path) -> dict | None:
     return {"algo": cell.algo, "preprocess": cell.preprocess, "seed": cell.seed,
             **{k: ev.get(k) for k in (*tables.ACC_COLUMNS, "success_rate", "fall_rate", "mean_return",
                                       "mean_distance_m", "mean_length_steps")},
-            "training_time_s": s.get("training_time_total_s", s.get("training_time_s")), "env_steps": s.get("env_steps"),
+            "training_time_s": s.get("training_time_total_s", s.get("training_time_s")),
+            "env_steps": s.get("env_steps"),
             "env_steps_per_s": s.get("env_steps_per_s"), "eval_episodes": s.get("eval_episodes"),
             "eval_seed": s.get("eval_seed"), "terrain": s.get("terrain"),
             "run_dir": os.path.relpath(cell.run_config.out_dir, out), "device": (s.get("device") or {}).get("kind")}
@@ -522,18 +523,23 @@ def _copy_atomic(src: Path, dst: Path) -> None:
     run_io.atomic_write_bytes(dst, src.read_bytes())
 
 
-def merge_cells(plan: Plan, src: Path) -> list[str]:
-    """Copies into plan.out the cells of this grid that are finished in `src` (the same sweep run on another
-    machine, e.g. what a device call brought back) and not in plan.out, with their figure records, and the
-    baseline if plan.out has none. Left out: a cell of src without summary.json (cut mid-training), and every
-    cell's checkpoints/ and tb/. Each cell lands by a rename, so a kill leaves no half-copied cell that reads as
-    finished; an unfinished attempt in plan.out is replaced. Returns the names of the cells copied."""
-    from op3mjx.train import CHECKPOINT_SUBDIR, TB_DIR
+def check_merge_source(plan: Plan, src: Path) -> None:
+    """Raises SweepError unless `src` holds a sweep with plan's settings (another sweep's cells would compare
+    other things) and is not plan.out itself."""
     if src.resolve() == plan.out.resolve():
         raise SweepError(f"--merge-from {src} is --out itself")
     if not (src / CONFIG_FILE).is_file():
         raise SweepError(f"--merge-from {src} holds no sweep ({CONFIG_FILE} missing)")
-    check_out_dir(src, plan.settings)  # another sweep's cells would compare other things
+    check_out_dir(src, plan.settings)
+
+
+def merge_cells(plan: Plan, src: Path) -> list[str]:
+    """Copies into plan.out the cells of this grid that are finished in `src` (checked by check_merge_source)
+    and not in plan.out, with their figure records, and the baseline if plan.out has none. Left out: a cell of
+    src without summary.json (cut mid-training), and every cell's checkpoints/ and tb/. Each cell lands by a
+    rename, so a kill leaves no half-copied cell that reads as finished; an unfinished attempt in plan.out is
+    replaced. Returns the names of the cells copied."""
+    from op3mjx.train import CHECKPOINT_SUBDIR, TB_DIR
     copied = []
     for cell in sorted(plan.cells, key=_cell_order):
         there, here = src / CELLS_DIR / cell.name, Path(cell.run_config.out_dir)
@@ -574,17 +580,15 @@ def report_only(plan: Plan, figures: bool, merge_from: Path | None = None) -> in
         config = check_out_dir(plan.out, plan.settings)
         if config is None:
             raise SweepError(f"{plan.out} holds no sweep ({CONFIG_FILE} missing): nothing to report")
+        if merge_from is not None:
+            check_merge_source(plan, merge_from)
         lock = acquire_lock(plan.out)
     except SweepError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     try:
         if merge_from is not None:
-            try:
-                copied = merge_cells(plan, merge_from)
-            except SweepError as e:
-                print(f"error: {e}", file=sys.stderr)
-                return 2
+            copied = merge_cells(plan, merge_from)
             _log(f"merged from {merge_from}: {', '.join(copied) or 'nothing new'}")
             if copied:
                 config = {**config, "merges": [*config.get("merges", []), {
