@@ -39,6 +39,8 @@ Run directory (`out_dir`)::
                        reward terms ...); rewritten atomically; on resume rows past the checkpoint are dropped
     tb/                TensorBoard event files (tensorboardX), step = env steps
     checkpoints/       the algos loop's orbax checkpoints (exact resume; not for ppo_brax)
+    checkpoints_portable/  the latest checkpoint's learner state alone (a few MB; `loop.train`'s portable
+                       checkpoints): what a resume on another machine continues from, with new episodes
     params.msgpack     trained (normalizer, policy, value) params, flax msgpack of their state dict
     policy.json        what load_policy needs to rebuild the networks (obs/action size, network config,
                        env config)
@@ -79,7 +81,7 @@ from op3mjx.run_config import (ENV_FLAG_FIELDS, EVAL_SEED, LOOP_ALGOS, Plan, Run
 from op3mjx.typed_config import RunConfigError, field_keys, type_name
 
 PHYSICS_STEPS_PER_ENV_STEP = env_lib.WINDOW  # 128 physics steps per gait (env) step
-CHECKPOINT_SUBDIR = "checkpoints"
+CHECKPOINT_SUBDIR, PORTABLE_CHECKPOINT_SUBDIR = "checkpoints", "checkpoints_portable"
 MAX_CHECKPOINTS = 3
 CONFIG_FILE, METRICS_FILE, SUMMARY_FILE = "config.json", "metrics.csv", "summary.json"
 PREVIOUS_SUMMARY_FILE = "summary.previous.json"  # the summary of a complete run that --resume extends
@@ -137,6 +139,24 @@ def _checkpoint_steps(ckpt_dir: Path) -> list[int]:
     return sorted(int(p.name) for p in ckpt_dir.iterdir() if p.is_dir() and p.name.isdigit())
 
 
+def _latest_checkpoint(out: Path) -> tuple[int | None, dict | None, Path | None]:
+    """(update, meta, folder) of the checkpoint a resume continues from: the furthest of the full and the
+    portable ones, the full one on a tie (as `loop.train` picks). CheckpointError if unreadable."""
+    from op3mjx.algos import checkpoint as ckpt_lib
+    best = (None, None, None)
+    for sub in (CHECKPOINT_SUBDIR, PORTABLE_CHECKPOINT_SUBDIR):
+        if not _checkpoint_steps(out / sub):
+            continue
+        checkpointer = ckpt_lib.Checkpointer(str(out / sub), None)
+        try:
+            latest = checkpointer.latest_step()
+            if latest is not None and (best[0] is None or latest > best[0]):
+                best = (latest, checkpointer.read_meta(latest), out / sub)
+        finally:
+            checkpointer.close()
+    return best
+
+
 @dataclasses.dataclass
 class _DirState:
     previous: dict | None  # the stored config.json
@@ -165,7 +185,7 @@ def _inspect_out_dir(plan: Plan) -> _DirState:
         if diffs:
             raise RunConfigError(f"{out} holds a run with a different config ({'; '.join(diffs)}); "
                                  "use another --out for a different config")
-    steps = _checkpoint_steps(out / CHECKPOINT_SUBDIR)
+    steps = sorted(_checkpoint_steps(out / CHECKPOINT_SUBDIR) + _checkpoint_steps(out / PORTABLE_CHECKPOINT_SUBDIR))
     if not cfg.resume:
         if steps:
             raise RunConfigError(f"{out} already holds checkpoints (latest update {steps[-1]}); pass --resume "
@@ -190,19 +210,11 @@ def _inspect_out_dir(plan: Plan) -> _DirState:
         return _DirState(None, 0, 0, None)
     if not steps:
         return _DirState(previous, 0, 0, None)
-    from op3mjx.algos import checkpoint as ckpt_lib
-    checkpointer = ckpt_lib.Checkpointer(str(out / CHECKPOINT_SUBDIR), MAX_CHECKPOINTS)
-    try:
-        latest = checkpointer.latest_step()
-        # CheckpointError if unreadable: surfaced before anything is built or compiled
-        meta = None if latest is None else checkpointer.read_meta(latest)
-    finally:
-        if hasattr(checkpointer, "close"):
-            checkpointer.close()
+    latest, meta, where = _latest_checkpoint(out)
     if latest is None:
         return _DirState(previous, 0, 0, None)
     if meta.get("algorithm") != cfg.algo:
-        raise CheckpointMismatchError(f"checkpoint {out / CHECKPOINT_SUBDIR / str(latest)} was written by "
+        raise CheckpointMismatchError(f"checkpoint {where / str(latest)} was written by "
                                       f"{meta.get('algorithm')!r}, this run is {cfg.algo!r}")
     env_steps = int(meta.get("env_steps", latest * plan.steps_per_update))
     if latest > plan.total_updates:
@@ -409,6 +421,7 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
     if cfg.algo in LOOP_ALGOS:
         kwargs.update(num_evals=cfg.num_evals, run_evals=cfg.train_eval_envs > 0,
                       num_eval_envs=max(cfg.train_eval_envs, 1), checkpoint_dir=str(out / CHECKPOINT_SUBDIR),
+                      portable_checkpoint_dir=str(out / PORTABLE_CHECKPOINT_SUBDIR),
                       checkpoint_every=cfg.checkpoint_every, resume=True, max_to_keep=MAX_CHECKPOINTS,
                       time_budget_s=cfg.time_budget_s, init_std=cfg.init_std, init_mean_action=cfg.init_action,
                       freeze_normalizer=cfg.freeze_normalizer)

@@ -270,6 +270,55 @@ def test_time_budget_stops_early_with_a_checkpoint_and_resume_finishes(tmp_path)
         probe.train_probe("a2c", total * per_update, time_budget_s=0.0)
 
 
+def test_portable_checkpoint_carries_the_learner_state_to_another_machine(tmp_path):
+    """portable_checkpoint_dir: the learner state alone (latest kept). On a 'new machine' (no full
+    checkpoints), a resume starts from exactly that state at its update and runs to the end; where the full
+    checkpoint is as far, it wins and the resume is bitwise the straight run."""
+    cfg = ALGORITHMS["trpo"].config_cls(**probe.PROBE_HPARAMS["trpo"])
+    per_update = probe.PROBE_COMMON["num_envs"] * cfg.unroll_length
+    full, port = tmp_path / "full", tmp_path / "portable"
+    _, straight, _ = probe.train_probe("trpo", 4 * per_update, num_evals=1)
+    _, half, _ = probe.train_probe("trpo", 2 * per_update, num_evals=1, checkpoint_dir=str(full),
+                                   checkpoint_every=1, portable_checkpoint_dir=str(port))
+    assert sorted(int(d) for d in os.listdir(full) if d.isdigit()) == [1, 2]
+    assert sorted(int(d) for d in os.listdir(port) if d.isdigit()) == [2]  # the latest only
+    full_meta = ocp.CheckpointManager(str(full)).restore(2, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+    port_meta = ocp.CheckpointManager(str(port)).restore(2, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+    assert port_meta["meta"]["env_state"] == "reset on restore" and port_meta["meta"]["update_step"] == 2
+    assert not any("env_state" in leaf[0] for leaf in port_meta["meta"]["leaves"])
+    assert len(port_meta["meta"]["leaves"]) < len(full_meta["meta"]["leaves"])
+
+    # Both present: the full checkpoint wins, the resume is exact.
+    _, resumed_full, _ = probe.train_probe("trpo", 4 * per_update, num_evals=1, checkpoint_dir=str(full),
+                                           portable_checkpoint_dir=str(port), resume=True)
+    for got, want in zip(jax.tree_util.tree_leaves(resumed_full), jax.tree_util.tree_leaves(straight)):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+
+    # Another machine: only the portable checkpoint (update 2) came along.
+    shutil.rmtree(port)
+    _, half, _ = probe.train_probe("trpo", 2 * per_update, num_evals=1, checkpoint_dir=str(tmp_path / "f2"),
+                                   portable_checkpoint_dir=str(port))
+    starts = []
+    _, moved, history = probe.train_probe(
+        "trpo", 4 * per_update, num_evals=1, checkpoint_dir=str(tmp_path / "elsewhere"),
+        portable_checkpoint_dir=str(port), resume=True,
+        policy_params_fn=lambda steps, _, params: starts.append((steps, params)))
+    assert starts[0][0] == 2 * per_update
+    for got, want in zip(jax.tree_util.tree_leaves(starts[0][1]), jax.tree_util.tree_leaves(half)):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    assert [h[1] for h in history] == [4]
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(moved))
+    assert sorted(int(d) for d in os.listdir(port) if d.isdigit()) == [4]
+    with pytest.raises(CheckpointMismatchError, match="num_envs"):
+        probe.train_probe("trpo", 4 * per_update, num_evals=1, checkpoint_dir=str(tmp_path / "f3"),
+                          portable_checkpoint_dir=str(port), resume=True, num_envs=16)
+    with pytest.raises(ValueError, match="resume=True"):
+        probe.train_probe("trpo", 4 * per_update, num_evals=1, checkpoint_dir=str(tmp_path / "f4"),
+                          portable_checkpoint_dir=str(port))
+    with pytest.raises(ValueError, match="needs a checkpoint_dir"):
+        probe.train_probe("trpo", per_update, portable_checkpoint_dir=str(port))
+
+
 def test_warm_start_continues_from_the_given_params():
     """init_params: the first update's episodes already score like the trained policy (a fresh start
     scores like a random one), the params are the given ones (tiny step size), and params of other

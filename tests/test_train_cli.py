@@ -471,6 +471,19 @@ def test_time_budget_stops_saves_and_resumes_to_the_straight_run(tiny_run, tmp_p
     assert summary["stopped_by_time_budget"] is True and summary["time_budget_s"] == 0.001
     assert summary["env_steps"] == PER_UPDATE  # the first stop: ceil(8 updates / BUDGET_CHUNKS) = 1 update
     assert train._checkpoint_steps(out / "checkpoints") == [1] and (out / "params.msgpack").is_file()
+    assert train._checkpoint_steps(out / "checkpoints_portable") == [1]
+    # On another machine only the run dir without its full checkpoints came along (what a device call brings
+    # back): the resume continues from the portable checkpoint's update with new episodes.
+    moved = tmp_path / "moved"
+    shutil.copytree(out, moved, ignore=shutil.ignore_patterns("checkpoints"))
+    proc = _cli(TINY + ["--out", moved, "--no-progress", "--resume"])
+    assert proc.returncode == 0, proc.stdout[-5000:]
+    assert f"resuming {moved} from update 1" in proc.stdout
+    summary = run_io.read_json(moved / "summary.json")
+    assert summary["env_steps"] == TIMESTEPS and summary["resumed_from_env_steps"] == PER_UPDATE
+    assert [int(r["env_steps"]) for r in run_io.read_csv(moved / "metrics.csv")] == list(
+        range(PER_UPDATE, TIMESTEPS + 1, PER_UPDATE))
+    assert train._checkpoint_steps(moved / "checkpoints_portable") == [UPDATES]
     proc = _cli(args + ["--resume"])
     assert proc.returncode == 0, proc.stdout[-5000:]
     summary = run_io.read_json(out / "summary.json")

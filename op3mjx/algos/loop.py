@@ -45,6 +45,16 @@ report past the latest checkpoint is redone on resume).  ``resume=True`` with an
 fresh; ``resume=False`` with existing checkpoints raises (never clobbers).
 Eval rollouts use the evaluator's own key stream (not checkpointed), so
 only eval numbers, not training, differ after a resume.
+
+Portable checkpoints.  The env state is most of a checkpoint (~113 kB an
+OP3 env: ~0.9 GB at 8192 envs), too big to carry between machines (a
+device call brings back at most 64 MiB).  With ``portable_checkpoint_dir``
+every save also writes the ``TrainState`` alone there (a few MB; the
+latest one is kept).  A resume uses the full checkpoint when it is at
+least as far; else it continues from the portable one with freshly reset
+envs (keys from the seed and the update count): the learner state is
+exact, the episodes in flight restart, so the run is no longer bitwise the
+straight one (logged as a warning).
 """
 
 from __future__ import annotations
@@ -231,7 +241,7 @@ def _checkpoint_due(current: int, total: int, eval_points: set,
 
 def _validate_common(num_timesteps, num_envs, episode_length, action_repeat,
                      num_evals, num_eval_envs, checkpoint_every, resume,
-                     checkpoint_dir, device_count):
+                     checkpoint_dir, device_count, portable_checkpoint_dir=None):
     for name, v in dict(num_envs=num_envs, episode_length=episode_length,
                         action_repeat=action_repeat).items():
         if not isinstance(v, (int, np.integer)) or v <= 0:
@@ -249,6 +259,8 @@ def _validate_common(num_timesteps, num_envs, episode_length, action_repeat,
             f"checkpoint_every must be a positive int (updates), got {checkpoint_every!r}")
     if resume and checkpoint_dir is None:
         raise ValueError("resume=True needs a checkpoint_dir")
+    if portable_checkpoint_dir is not None and checkpoint_dir is None:
+        raise ValueError("portable_checkpoint_dir needs a checkpoint_dir")
     if num_envs % device_count:
         raise ValueError(
             f"num_envs={num_envs} is not divisible by the number of devices "
@@ -283,6 +295,7 @@ def train(
     checkpoint_dir: Optional[str] = None,
     checkpoint_every: Optional[int] = None,
     resume: bool = False,
+    portable_checkpoint_dir: Optional[str] = None,
     max_to_keep: Optional[int] = 3,
     time_budget_s: Optional[float] = None,
     init_params: Optional[Tuple[Any, Any, Any]] = None,
@@ -316,6 +329,8 @@ def train(
       checkpoint_dir / checkpoint_every / resume / max_to_keep: see module
         docstring; ``checkpoint_every`` is in updates (None: at eval points
         and at the end).
+      portable_checkpoint_dir: also save the learner state alone here, at
+        every checkpoint (module docstring); needs ``checkpoint_dir``.
       time_budget_s: stop at the first chunk boundary after this many
         seconds since this call began (env reset, init and every compile
         included), with a checkpoint there; the host loop then stops every
@@ -362,7 +377,7 @@ def train(
     ndev = len(devices)
     _validate_common(num_timesteps, num_envs, episode_length, action_repeat,
                      num_evals, num_eval_envs, checkpoint_every, resume,
-                     checkpoint_dir, ndev)
+                     checkpoint_dir, ndev, portable_checkpoint_dir)
     envs_per_device = num_envs // ndev
     algorithm.validate(config, envs_per_device, config.unroll_length)
     steps_per_update = num_envs * config.unroll_length * action_repeat
@@ -379,9 +394,8 @@ def train(
     env = wrap(environment, episode_length=episode_length,
                action_repeat=action_repeat, randomization_fn=v_randomization_fn)
 
-    reset_keys = jnp.reshape(jax.random.split(key_env, num_envs),
-                             (ndev, envs_per_device, -1))
-    env_state = jax.pmap(env.reset, axis_name=AXIS, devices=devices)(reset_keys)
+    pmapped_reset = jax.pmap(env.reset, axis_name=AXIS, devices=devices)
+    env_state = _reset_envs(pmapped_reset, key_env, num_envs, ndev)
     if "final_obs" not in env_state.info:
         raise ValueError("the wrapped env must record state.info['final_obs'] "
                          "(keep op3mjx.algos.loop.FinalObsWrapper in wrap_env_fn)")
@@ -432,10 +446,14 @@ def train(
 
     checkpointer = (None if checkpoint_dir is None else
                     ckpt_lib.Checkpointer(checkpoint_dir, max_to_keep))
+    portable = (None if portable_checkpoint_dir is None else
+                ckpt_lib.Checkpointer(portable_checkpoint_dir, 1))
     try:
         if checkpointer is not None:
-            ts_host, env_host = _restore_or_fresh(checkpointer, resume, ts_host,
-                                                  env_host, meta)
+            ts_host, env_host = _restore_or_fresh(
+                checkpointer, portable, resume, ts_host, env_host, meta,
+                lambda step: devices_lib.merge_envs(_reset_envs(
+                    pmapped_reset, jax.random.fold_in(key_env, step), num_envs, ndev)))
         evaluator = None
         if run_evals and num_evals > 0:
             evaluator = _make_evaluator(
@@ -447,11 +465,12 @@ def train(
                                     normalize_observations and not freeze_normalizer)
         ts_host, metrics = _host_loop(
             step_fn, devices, ts_host, env_host, total_updates, steps_per_update,
-            num_evals, checkpoint_every, checkpointer, meta, evaluator,
+            num_evals, checkpoint_every, checkpointer, portable, meta, evaluator,
             make_policy, progress_fn, policy_params_fn, time_budget_s, t_begin)
     finally:
-        if checkpointer is not None:
-            checkpointer.close()
+        for c in (checkpointer, portable):
+            if c is not None:
+                c.close()
     return make_policy, _inference_params(ts_host), metrics
 
 
@@ -484,26 +503,46 @@ def _warm_start(algorithm, config, ts: TrainState, init_params) -> TrainState:
                       opt_state=devices_lib.to_host(algorithm.init_opt_state(config, params, normalizer)))
 
 
-def _restore_or_fresh(checkpointer, resume: bool, ts_host, env_host, meta):
-    """Latest checkpoint if any (validated), else the fresh state."""
+def _reset_envs(pmapped_reset, key, num_envs: int, ndev: int) -> State:
+    """``num_envs`` envs reset from ``key`` by the pmapped batch reset: leaves [ndev, num_envs / ndev, ...]."""
+    return pmapped_reset(jnp.reshape(jax.random.split(key, num_envs), (ndev, num_envs // ndev, -1)))
+
+
+def _restore_or_fresh(checkpointer, portable, resume: bool, ts_host, env_host, meta,
+                      reset_envs: Callable[[int], Any]):
+    """The latest checkpoint if any (validated), else the fresh state.
+
+    Full checkpoints win ties; a further portable one (``portable`` may be None) gives the learner
+    state with ``reset_envs(update_step)`` as the env state (module docstring)."""
     latest = checkpointer.latest_step()
-    if latest is None:
+    latest_portable = None if portable is None else portable.latest_step()
+    if latest is None and latest_portable is None:
         if resume:
             logging.info("resume=True but %s is empty: starting fresh",
                          checkpointer.directory)
         return ts_host, env_host
     if not resume:
+        where = checkpointer if latest is not None else portable
         raise ValueError(
-            f"checkpoint_dir {checkpointer.directory} already holds checkpoints "
-            f"(latest update {latest}); pass resume=True to continue or use a "
-            "new directory")
-    restored, _ = checkpointer.restore(
-        latest, {"train_state": ts_host, "env_state": env_host}, meta)
-    ts_host, env_host = restored["train_state"], restored["env_state"]
+            f"checkpoint_dir {where.directory} already holds checkpoints "
+            f"(latest update {latest if latest is not None else latest_portable}); "
+            "pass resume=True to continue or use a new directory")
+    if latest is not None and (latest_portable is None or latest >= latest_portable):
+        restored, _ = checkpointer.restore(
+            latest, {"train_state": ts_host, "env_state": env_host}, meta)
+        ts_host, env_host = restored["train_state"], restored["env_state"]
+        source = checkpointer.directory
+    else:
+        latest = latest_portable
+        restored, _ = portable.restore(latest, {"train_state": ts_host}, meta)
+        ts_host, env_host = restored["train_state"], reset_envs(latest)
+        source = portable.directory
+        logging.warning("resuming from the portable checkpoint %s at update %d: the learner state is "
+                        "exact, the envs start new episodes", source, latest)
     if int(ts_host.update_step) != latest:
         raise ckpt_lib.CheckpointError(
             f"checkpoint {latest} holds update_step {int(ts_host.update_step)}")
-    logging.info("resumed from %s at update %d", checkpointer.directory, latest)
+    logging.info("resumed from %s at update %d", source, latest)
     return ts_host, env_host
 
 
@@ -537,7 +576,7 @@ def _chunk_metrics(msum, ssum, n: int, dt: float, steps_per_update: int,
 
 def _host_loop(step_fn, devices, ts_host, env_host, total_updates: int,
                steps_per_update: int, num_evals: int,
-               checkpoint_every: Optional[int], checkpointer, meta, evaluator,
+               checkpoint_every: Optional[int], checkpointer, portable, meta, evaluator,
                make_policy, progress_fn, policy_params_fn, time_budget_s, t_begin):
     """Run chunks up to ``total_updates`` (or ``time_budget_s`` after ``t_begin``); checkpoint / eval / report."""
     ndev = len(devices)
@@ -594,9 +633,11 @@ def _host_loop(step_fn, devices, ts_host, env_host, total_updates: int,
         progress_fn(env_steps, metrics)
         if checkpointer is not None and (over_budget or _checkpoint_due(
                 current, total_updates, eval_points, checkpoint_every)):
+            step_meta = dict(meta, update_step=current, env_steps=env_steps)
             checkpointer.save(current, {"train_state": ts_host,
-                                        "env_state": devices_lib.merge_envs(env_dev)},
-                              dict(meta, update_step=current, env_steps=env_steps))
+                                        "env_state": devices_lib.merge_envs(env_dev)}, step_meta)
+            if portable is not None:  # after the full one: a kill between leaves the full one further
+                portable.save(current, {"train_state": ts_host}, dict(step_meta, env_state="reset on restore"))
         if over_budget:
             logging.info("time budget of %.0f s reached at update %d of %d",
                          time_budget_s, current, total_updates)
