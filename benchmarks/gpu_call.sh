@@ -17,7 +17,11 @@ while [ $# -ge 2 ]; do
   t0=$(date +%s)
   timeout --signal=INT --kill-after=10 "$limit" bash -c "$cmd" 2>&1 | grep -v -e "import warp" -e "mujoco_warp" -e "JAXopt" -e "warnings.warn"
   echo "=== rc=${PIPESTATUS[0]} after $(( $(date +%s) - t0 )) s"
-  # after every command, so a call cut off by its own limit still brings back what was done
-  # without training checkpoints (~80 MB a run: a tarball that big does not come back; export first)
-  tar -czf "$OUT/results.tar.gz.tmp" -C "$RES" --exclude=log.txt --exclude=checkpoints . && mv "$OUT/results.tar.gz.tmp" "$OUT/results.tar.gz"
+  # after every command, so a call cut off by its own limit still brings back what was done; without
+  # full training checkpoints (~0.9 GB at 8192 envs: that does not come back) but with the portable ones
+  # (the learner state alone, a few MB) of runs that did not finish, which a later call resumes from
+  excl=(--exclude=log.txt --exclude=checkpoints)
+  while IFS= read -r d; do excl+=("--exclude=./${d#"$RES"/}/checkpoints_portable"); done \
+    < <(find "$RES" -name summary.json -printf '%h\n')
+  tar -czf "$OUT/results.tar.gz.tmp" -C "$RES" "${excl[@]}" . && mv "$OUT/results.tar.gz.tmp" "$OUT/results.tar.gz"
 done 2>&1 | tee "$RES/log.txt" "$OUT/log.txt"

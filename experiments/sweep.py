@@ -36,7 +36,9 @@ seeds) in the same folder adds cells and reuses the finished ones (summary.csv/.
 the latest command's grid). A live sweep holds OUT/.sweep.lock; a second one in the same folder is refused.
 --report-only trains nothing: it rewrites summary.csv, summary.md and the figures from the cells finished in
 OUT (e.g. after a sweep cut before its figures). --merge-from DIR does the same after copying in the cells
-finished in DIR, a copy of the same sweep from another machine (cells cut there are left out).
+finished in DIR, a copy of the same sweep from another machine, and the cells cut there with their portable
+checkpoint (`train.PORTABLE_CHECKPOINT_SUBDIR`, the learner state alone: a few MB where the full checkpoint
+of 8192 envs is ~0.9 GB), so that the next run here (or on a third machine given OUT) resumes them.
 
 Outputs in OUT (default results/sweep_<preset>/):
   config.json     settings, grid, the command line, preset, versions (jax, mujoco, brax, ...), device
@@ -429,9 +431,7 @@ def run_cell(cell: Cell, out: Path, progress: bool) -> dict:
     status = "skipped (finished)"
     t0 = time.time()
     if read_cell_summary(run_dir) is None:
-        ckpt = run_dir / train.CHECKPOINT_SUBDIR
-        resumed = ckpt.is_dir() and any(p.name.isdigit() for p in ckpt.iterdir())
-        status = "resumed from checkpoint" if resumed else "trained"
+        status = "resumed from checkpoint" if checkpointed_update(run_dir) else "trained"
         train.run(cfg, progress=progress)
     rec_json = out / RECORDS_DIR / f"{cell.name}.json"
     if cell.record and not record_done(rec_json):
@@ -533,31 +533,43 @@ def check_merge_source(plan: Plan, src: Path) -> None:
     check_out_dir(src, plan.settings)
 
 
+def checkpointed_update(run_dir: Path) -> int:
+    """The update a resume of the cell in `run_dir` continues from (0: none), full or portable checkpoint."""
+    from op3mjx.train import CHECKPOINT_SUBDIR, PORTABLE_CHECKPOINT_SUBDIR, _checkpoint_steps
+    return max([0, *_checkpoint_steps(run_dir / CHECKPOINT_SUBDIR),
+                *_checkpoint_steps(run_dir / PORTABLE_CHECKPOINT_SUBDIR)])
+
+
 def merge_cells(plan: Plan, src: Path) -> list[str]:
     """Copies into plan.out the cells of this grid that are finished in `src` (checked by check_merge_source)
-    and not in plan.out, with their figure records, and the baseline if plan.out has none. Left out: a cell of
-    src without summary.json (cut mid-training), and every cell's checkpoints/ and tb/. Each cell lands by a
-    rename, so a kill leaves no half-copied cell that reads as finished; an unfinished attempt in plan.out is
-    replaced. Returns the names of the cells copied."""
-    from op3mjx.train import CHECKPOINT_SUBDIR, TB_DIR
+    and not in plan.out, with their figure records, and the baseline if plan.out has none; without their
+    checkpoints and tb/. A cell cut mid-training in src comes with its portable checkpoint (what a resume
+    here continues from) if it got further than plan.out's attempt at it. Each cell lands by a rename, so a
+    kill leaves no half-copied cell that reads as finished; an unfinished attempt in plan.out is replaced.
+    Returns the names of the cells copied (a cut one as 'NAME (cut at update K)')."""
+    from op3mjx.train import CHECKPOINT_SUBDIR, PORTABLE_CHECKPOINT_SUBDIR, TB_DIR
     copied = []
     for cell in sorted(plan.cells, key=_cell_order):
         there, here = src / CELLS_DIR / cell.name, Path(cell.run_config.out_dir)
-        if read_cell_summary(there) is None:
-            continue
+        finished = read_cell_summary(there) is not None
         if read_cell_summary(here) is not None:
-            _log(f"merge: {cell.name} is finished in both; kept {here}")
+            if finished:
+                _log(f"merge: {cell.name} is finished in both; kept {here}")
+            continue
+        cut_at = 0 if finished else checkpointed_update(there)
+        if not finished and cut_at <= checkpointed_update(here):
             continue
         tmp, old = here.with_name(f".{cell.name}.merging"), here.with_name(f".{cell.name}.replaced")
         for leftover in (tmp, old):  # of a merge killed midway
             shutil.rmtree(leftover, ignore_errors=True)
-        shutil.copytree(there, tmp, ignore=shutil.ignore_patterns(CHECKPOINT_SUBDIR, TB_DIR))
+        left_out = (CHECKPOINT_SUBDIR, TB_DIR) + ((PORTABLE_CHECKPOINT_SUBDIR,) if finished else ())
+        shutil.copytree(there, tmp, ignore=shutil.ignore_patterns(*left_out))
         if here.exists():
             os.replace(here, old)
         os.replace(tmp, here)
         shutil.rmtree(old, ignore_errors=True)
-        copied.append(cell.name)
-    records = [c.name for c in plan.cells if c.record and c.name in copied]  # records of the cells copied
+        copied.append(cell.name if finished else f"{cell.name} (cut at update {cut_at})")
+    records = [c.name for c in plan.cells if c.record and c.name in copied]  # records of the finished cells copied
     baseline = not (plan.out / BASELINE_FILE).is_file() and (src / BASELINE_FILE).is_file()
     (plan.out / RECORDS_DIR).mkdir(parents=True, exist_ok=True)
     for name in records + [BASELINE_RECORD] * baseline:  # the .npz first: record_done() needs both
@@ -847,7 +859,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "in --out (a sweep of the same settings)")
     p.add_argument("--merge-from", metavar="DIR",
                    help="train nothing: copy into --out the cells finished in DIR (the same sweep run elsewhere, "
-                        "e.g. a device call's results; cut cells, checkpoints and the lock are left out), then "
+                        "e.g. a device call's results; a cut cell comes with its portable checkpoint; full "
+                        "checkpoints, tb/ and the lock are left out), then "
                         "rewrite the report as --report-only does")
     return p
 

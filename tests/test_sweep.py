@@ -264,6 +264,10 @@ def _env():
     return env
 
 
+def read_cell_env_steps(run_dir: Path) -> int:
+    return json.loads((run_dir / "summary.json").read_text())["env_steps"]
+
+
 def _has_checkpoint(run_dir: Path) -> bool:
     ckpt = run_dir / "checkpoints"
     return ckpt.is_dir() and any(p.name.isdigit() for p in ckpt.iterdir())
@@ -427,8 +431,10 @@ def test_report_only_rewrites_the_report_and_trains_nothing(killed_and_resumed, 
 def test_merge_from_copies_only_finished_cells_of_the_same_sweep(killed_and_resumed, tmp_path, capsys):
     done = killed_and_resumed["out"]
     src = tmp_path / "device"  # what a cut device call brings back: one cell trained halfway, a stale lock
-    shutil.copytree(done, src)
+    shutil.copytree(done, src, ignore=shutil.ignore_patterns("checkpoints"))  # the tarball has no full ones
     (src / "cells" / "a2c_wavelet_s0" / "summary.json").unlink()
+    cut_at = sweep.checkpointed_update(src / "cells" / "a2c_wavelet_s0")  # its portable checkpoint's update
+    assert cut_at >= 1
     (src / sweep.LOCK_FILE).write_text(str(os.getpid()))
     out = tmp_path / "here"  # this machine's copy: one cell finished, one attempt unfinished, no baseline yet
     (out / "cells").mkdir(parents=True)
@@ -442,19 +448,30 @@ def test_merge_from_copies_only_finished_cells_of_the_same_sweep(killed_and_resu
     for c in ("ppo_wavelet_s0", "a2c_raw_s0"):
         assert (out / "cells" / c / "summary.json").read_text() == (done / "cells" / c / "summary.json").read_text()
     assert (out / "cells" / "ppo_raw_s0" / "summary.json").stat().st_mtime_ns == kept
-    assert not (out / "cells" / "a2c_wavelet_s0").exists()  # cut there: nothing of it copied
+    cut = out / "cells" / "a2c_wavelet_s0"  # cut there: copied with its portable checkpoint, unfinished
+    assert sweep.checkpointed_update(cut) == cut_at and not (cut / "summary.json").exists()
     for c in ("ppo_wavelet_s0", "a2c_raw_s0"):  # copied without what only a resume or TensorBoard needs
         assert (done / "cells" / c / "tb").is_dir() and not (out / "cells" / c / "tb").exists()
         assert _has_checkpoint(done / "cells" / c) and not (out / "cells" / c / "checkpoints").exists()
+        assert not (out / "cells" / c / "checkpoints_portable").exists()
     assert not list(out.rglob(".*.merging")) and not list(out.rglob(".*.replaced"))
     assert (out / "records" / "ppo_wavelet_s0.npz").read_bytes() == (done / "records" / "ppo_wavelet_s0.npz").read_bytes()
     assert not (out / "records" / "ppo_raw_s0.json").exists()  # not taken for a cell that was not copied
     assert (out / "baseline.json").read_text() == (done / "baseline.json").read_text()
     assert json.loads((out / "config.json").read_text())["merges"][-1]["copied"] == [
-        "ppo_wavelet_s0", "a2c_raw_s0", "baseline"]
+        "ppo_wavelet_s0", "a2c_raw_s0", f"a2c_wavelet_s0 (cut at update {cut_at})", "baseline"]
     expected = [r for r in tables.read_summary_csv(done / "summary.csv") if r["run_dir"] != "cells/a2c_wavelet_s0"]
     assert tables.read_summary_csv(out / "summary.csv") == expected
     assert not (out / sweep.LOCK_FILE).exists()
+    # the next sweep here resumes the cut cell from its portable checkpoint and finishes the grid
+    for name in ("ppo_raw_s0.npz", "ppo_raw_s0.json"):
+        shutil.copy(done / "records" / name, out / "records" / name)
+    assert sweep.main([*E2E_ARGS, "--jobs", "1", "--out", str(out), "--no-figures"]) == 0
+    log = capsys.readouterr().out
+    assert "a2c/wavelet seed 0: resumed from checkpoint" in log and log.count("skipped (finished") == 3, log
+    assert f"resuming {cut} from update {cut_at}" in log, log
+    assert json.loads((cut / "config.json").read_text())["sessions"][-1]["resumed_from_update"] == cut_at
+    assert read_cell_env_steps(cut) == read_cell_env_steps(done / "cells" / "a2c_wavelet_s0")
     # again: nothing new; from another sweep's folder, a folder with no sweep, or --out itself: clear errors
     assert sweep.main([*E2E_ARGS, "--out", str(out), "--merge-from", str(src), "--no-figures"]) == 0
     assert "nothing new" in capsys.readouterr().out
