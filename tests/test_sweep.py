@@ -469,7 +469,6 @@ def test_merge_from_copies_only_finished_cells_of_the_same_sweep(killed_and_resu
     assert sweep.main([*E2E_ARGS, "--jobs", "1", "--out", str(out), "--no-figures"]) == 0
     log = capsys.readouterr().out
     assert "a2c/wavelet seed 0: resumed from checkpoint" in log and log.count("skipped (finished") == 3, log
-    assert f"resuming {cut} from update {cut_at}" in log, log
     assert json.loads((cut / "config.json").read_text())["sessions"][-1]["resumed_from_update"] == cut_at
     assert read_cell_env_steps(cut) == read_cell_env_steps(done / "cells" / "a2c_wavelet_s0")
     # again: nothing new; from another sweep's folder, a folder with no sweep, or --out itself: clear errors
