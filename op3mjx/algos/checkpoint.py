@@ -13,6 +13,10 @@ update count)::
                  update_step, env_steps, and the path/shape/dtype of every
                  leaf.
 
+A portable checkpoint (``loop.train``'s ``portable_checkpoint_dir``) has the
+same layout with the ``TrainState`` alone (leaves of {"train_state": ...})
+and ``env_state: "reset on restore"`` in its meta.
+
 Orbax writes each step into ``<step>.orbax-checkpoint-tmp-*`` and renames it
 into place when complete (atomic rename on POSIX), so a process killed
 mid-save leaves only a tmp directory, which ``latest_step`` ignores.  Saving
