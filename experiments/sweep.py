@@ -28,12 +28,12 @@ Presets (`PRESETS`; --terrain/--timesteps/--num-envs/--seeds/--eval-episodes/--e
          heights unaided, but falls on paper_x4, as the study's robot did before training, Figure 15).
 
 Resuming: rerun the same command. A finished cell (its summary.json exists) is skipped and its results read
-back; a cell killed mid-training resumes from its last checkpoint (train.run with resume=True); the baseline
-and the figure records are done once. Every file the sweep writes is atomic (tmp + os.replace). An OUT
-folder that holds a different sweep (other settings, the physics `scene.SimConfig` included: a folder
-written before 2026-12-20 ran in the old default) is refused; changing only the grid (algos, preprocess,
-seeds) in the same folder adds cells and reuses the finished ones (summary.csv/.md and the figures then cover
-the latest command's grid). A live sweep holds OUT/.sweep.lock; a second one in the same folder is refused.
+back; a cell killed mid-training resumes from its last checkpoint (train.run with resume=True), before any
+new cell starts (--dry-run lists the order); the baseline and the figure records are done once. Every file
+the sweep writes is atomic (tmp + os.replace). An OUT folder that holds a different sweep (other settings,
+the physics `scene.SimConfig` included: a folder written before 2026-12-20 ran in the old default) is
+refused; changing only the grid (algos, preprocess, seeds) in the same folder adds cells and reuses the
+finished ones (summary.csv/.md and the figures then cover the latest command's grid). A live sweep holds OUT/.sweep.lock; a second one in the same folder is refused.
 --report-only trains nothing: it rewrites summary.csv, summary.md and the figures from the cells finished in
 OUT (e.g. after a sweep cut before its figures). --merge-from DIR does the same after copying in the cells
 finished in DIR, a copy of the same sweep from another machine, and the cells cut there with their portable
@@ -719,6 +719,14 @@ def _metrics_env_steps(run_dir: Path) -> int:
         return 0
 
 
+def cells_to_run(plan: Plan) -> list[Cell]:
+    """The cells still to train or to record, in the order they run: those cut mid-training (with a
+    checkpoint) first, so a partly trained cell is finished before new ones start; then grid order."""
+    todo = [c for c in plan.cells if read_cell_summary(Path(c.run_config.out_dir)) is None
+            or (c.record and not record_done(plan.out / RECORDS_DIR / f"{c.name}.json"))]
+    return sorted(todo, key=lambda c: checkpointed_update(Path(c.run_config.out_dir)) == 0)
+
+
 def execute(plan: Plan, config: dict, baseline_run_config) -> list[str]:
     """Runs the baseline and every unfinished cell; returns the failures (cell: error)."""
     progress = _Progress(plan)
@@ -726,8 +734,7 @@ def execute(plan: Plan, config: dict, baseline_run_config) -> list[str]:
     s = plan.settings
     need_baseline = not (plan.out / BASELINE_FILE).is_file() or not record_done(
         plan.out / RECORDS_DIR / f"{BASELINE_RECORD}.json")
-    todo = [c for c in plan.cells if read_cell_summary(Path(c.run_config.out_dir)) is None
-            or (c.record and not record_done(plan.out / RECORDS_DIR / f"{c.name}.json"))]
+    todo = cells_to_run(plan)
     for c in plan.cells:
         if c not in todo:
             progress.done += 1
@@ -931,6 +938,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.dry_run:
         for c in plan.cells:
             _log(f"  {c.name}{' (+records)' if c.record else ''}: {c.run_config.out_dir}")
+        order = [f"{c.name} (cut at update {k})" if (k := checkpointed_update(Path(c.run_config.out_dir)))
+                 else c.name for c in cells_to_run(plan)]
+        _log(f"to run, in this order: {', '.join(order) or 'nothing'}")
         return 0
     if args.report_only or args.merge_from:
         return report_only(plan, figures=not args.no_figures,

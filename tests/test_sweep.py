@@ -236,6 +236,26 @@ def test_out_folder_of_another_sweep_is_refused(tmp_path, capsys):
     assert "12 cells" in capsys.readouterr().out
 
 
+def test_cells_cut_mid_training_run_first(tmp_path, capsys):
+    """A cell with a checkpoint (full or portable) runs before any new cell; finished ones not at all."""
+    out = tmp_path / "sw"
+    args = ["--preset", "smoke", "--algos", "ppo,a2c", "--preprocess", "raw,wavelet", "--out", str(out)]
+    plan = sweep.make_plan(sweep.build_parser().parse_args(args), "smoke")
+    cells = {c.name: Path(c.run_config.out_dir) for c in plan.cells}
+    assert [c.name for c in sweep.cells_to_run(plan)] == ["ppo_raw_s0", "ppo_wavelet_s0", "a2c_raw_s0",
+                                                        "a2c_wavelet_s0"]
+    (cells["a2c_wavelet_s0"] / "checkpoints_portable" / "3").mkdir(parents=True)
+    (cells["a2c_raw_s0"] / "checkpoints" / "2").mkdir(parents=True)
+    cells["ppo_raw_s0"].mkdir(parents=True)
+    (cells["ppo_raw_s0"] / "summary.json").write_text(json.dumps({"eval": {}}))  # trained, records not yet: still to do
+    assert sweep.checkpointed_update(cells["a2c_wavelet_s0"]) == 3
+    assert [c.name for c in sweep.cells_to_run(plan)] == ["a2c_raw_s0", "a2c_wavelet_s0", "ppo_raw_s0",
+                                                        "ppo_wavelet_s0"]
+    assert sweep.main([*args, "--dry-run"]) == 0
+    assert ("to run, in this order: a2c_raw_s0 (cut at update 2), a2c_wavelet_s0 (cut at update 3), "
+            "ppo_raw_s0, ppo_wavelet_s0") in capsys.readouterr().out
+
+
 def test_seeds_parsing_and_cell_validation(capsys):
     assert sweep.parse_seeds(["0,1", "3-4"]) == (0, 1, 3, 4)
     with pytest.raises(sweep.SweepError, match="twice"):
