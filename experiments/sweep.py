@@ -33,7 +33,8 @@ new cell starts (--dry-run lists the order); the baseline and the figure records
 the sweep writes is atomic (tmp + os.replace). An OUT folder that holds a different sweep (other settings,
 the physics `scene.SimConfig` included: a folder written before 2026-12-20 ran in the old default) is
 refused; changing only the grid (algos, preprocess, seeds) in the same folder adds cells and reuses the
-finished ones (summary.csv/.md and the figures then cover the latest command's grid). A live sweep holds OUT/.sweep.lock; a second one in the same folder is refused.
+finished ones (summary.csv/.md and the figures then cover the latest command's grid). A live sweep holds
+OUT/.sweep.lock; a second one in the same folder is refused.
 --report-only trains nothing: it rewrites summary.csv, summary.md and the figures from the cells finished in
 OUT (e.g. after a sweep cut before its figures). --merge-from DIR does the same after copying in the cells
 finished in DIR, a copy of the same sweep from another machine, and the cells cut there with their portable
@@ -426,6 +427,7 @@ def run_baseline(out: Path, run_config, eval_episodes: int, eval_seed: int) -> d
 def run_cell(cell: Cell, out: Path, progress: bool) -> dict:
     """Trains (or resumes, or skips) one cell, then writes its figure records if it is a record cell."""
     from op3mjx import train
+    from op3mjx.train import checkpointed_update
     cfg = cell.run_config
     run_dir = Path(cfg.out_dir)
     status = "skipped (finished)"
@@ -533,13 +535,6 @@ def check_merge_source(plan: Plan, src: Path) -> None:
     check_out_dir(src, plan.settings)
 
 
-def checkpointed_update(run_dir: Path) -> int:
-    """The update a resume of the cell in `run_dir` continues from (0: none), full or portable checkpoint."""
-    from op3mjx.train import CHECKPOINT_SUBDIR, PORTABLE_CHECKPOINT_SUBDIR, _checkpoint_steps
-    return max([0, *_checkpoint_steps(run_dir / CHECKPOINT_SUBDIR),
-                *_checkpoint_steps(run_dir / PORTABLE_CHECKPOINT_SUBDIR)])
-
-
 def merge_cells(plan: Plan, src: Path) -> list[str]:
     """Copies into plan.out the cells of this grid that are finished in `src` (checked by check_merge_source)
     and not in plan.out, with their figure records, and the baseline if plan.out has none; without their
@@ -547,7 +542,7 @@ def merge_cells(plan: Plan, src: Path) -> list[str]:
     here continues from) if it got further than plan.out's attempt at it. Each cell lands by a rename, so a
     kill leaves no half-copied cell that reads as finished; an unfinished attempt in plan.out is replaced.
     Returns the names of the cells copied (a cut one as 'NAME (cut at update K)')."""
-    from op3mjx.train import CHECKPOINT_SUBDIR, PORTABLE_CHECKPOINT_SUBDIR, TB_DIR
+    from op3mjx.train import CHECKPOINT_SUBDIR, PORTABLE_CHECKPOINT_SUBDIR, TB_DIR, checkpointed_update
     copied = []
     for cell in sorted(plan.cells, key=_cell_order):
         there, here = src / CELLS_DIR / cell.name, Path(cell.run_config.out_dir)
@@ -722,6 +717,7 @@ def _metrics_env_steps(run_dir: Path) -> int:
 def cells_to_run(plan: Plan) -> list[Cell]:
     """The cells still to train or to record, in the order they run: those cut mid-training (with a
     checkpoint) first, so a partly trained cell is finished before new ones start; then grid order."""
+    from op3mjx.train import checkpointed_update
     todo = [c for c in plan.cells if read_cell_summary(Path(c.run_config.out_dir)) is None
             or (c.record and not record_done(plan.out / RECORDS_DIR / f"{c.name}.json"))]
     return sorted(todo, key=lambda c: checkpointed_update(Path(c.run_config.out_dir)) == 0)
@@ -936,6 +932,7 @@ def main(argv: list[str] | None = None) -> int:
     if plan.small_scale:
         _log(_banner(plan))
     if args.dry_run:
+        from op3mjx.train import checkpointed_update
         for c in plan.cells:
             _log(f"  {c.name}{' (+records)' if c.record else ''}: {c.run_config.out_dir}")
         order = [f"{c.name} (cut at update {k})" if (k := checkpointed_update(Path(c.run_config.out_dir)))

@@ -139,6 +139,11 @@ def _checkpoint_steps(ckpt_dir: Path) -> list[int]:
     return sorted(int(p.name) for p in ckpt_dir.iterdir() if p.is_dir() and p.name.isdigit())
 
 
+def checkpointed_update(out: Path) -> int:
+    """The update a resume of the run in `out` continues from (0: no checkpoint), full or portable."""
+    return max([0, *_checkpoint_steps(out / CHECKPOINT_SUBDIR), *_checkpoint_steps(out / PORTABLE_CHECKPOINT_SUBDIR)])
+
+
 def _latest_checkpoint(out: Path) -> tuple[int | None, dict | None, Path | None]:
     """(update, meta, folder) of the checkpoint a resume continues from: the furthest of the full and the
     portable ones, the full one on a tie (as `loop.train` picks). CheckpointError if unreadable."""
@@ -185,10 +190,10 @@ def _inspect_out_dir(plan: Plan) -> _DirState:
         if diffs:
             raise RunConfigError(f"{out} holds a run with a different config ({'; '.join(diffs)}); "
                                  "use another --out for a different config")
-    steps = sorted(_checkpoint_steps(out / CHECKPOINT_SUBDIR) + _checkpoint_steps(out / PORTABLE_CHECKPOINT_SUBDIR))
+    last_update = checkpointed_update(out)
     if not cfg.resume:
-        if steps:
-            raise RunConfigError(f"{out} already holds checkpoints (latest update {steps[-1]}); pass --resume "
+        if last_update:
+            raise RunConfigError(f"{out} already holds checkpoints (latest update {last_update}); pass --resume "
                                  "to continue that run, or use another --out (nothing is overwritten)")
         if previous is not None:
             raise RunConfigError(f"{out} already holds a run ({CONFIG_FILE}); pass --resume to continue it, "
@@ -208,7 +213,7 @@ def _inspect_out_dir(plan: Plan) -> _DirState:
                                  "(brax's ppo.train has no exact resume); use --algo ppo for resumable runs, "
                                  "or another --out")
         return _DirState(None, 0, 0, None)
-    if not steps:
+    if not last_update:
         return _DirState(previous, 0, 0, None)
     latest, meta, where = _latest_checkpoint(out)
     if latest is None:

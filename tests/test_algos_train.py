@@ -278,8 +278,8 @@ def test_portable_checkpoint_carries_the_learner_state_to_another_machine(tmp_pa
     per_update = probe.PROBE_COMMON["num_envs"] * cfg.unroll_length
     full, port = tmp_path / "full", tmp_path / "portable"
     _, straight, _ = probe.train_probe("trpo", 4 * per_update, num_evals=1)
-    _, half, _ = probe.train_probe("trpo", 2 * per_update, num_evals=1, checkpoint_dir=str(full),
-                                   checkpoint_every=1, portable_checkpoint_dir=str(port))
+    probe.train_probe("trpo", 2 * per_update, num_evals=1, checkpoint_dir=str(full), checkpoint_every=1,
+                      portable_checkpoint_dir=str(port))
     assert sorted(int(d) for d in os.listdir(full) if d.isdigit()) == [1, 2]
     assert sorted(int(d) for d in os.listdir(port) if d.isdigit()) == [2]  # the latest only
     full_meta = ocp.CheckpointManager(str(full)).restore(2, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))

@@ -26,7 +26,7 @@ import pytest
 
 from experiments import paper_results as paper
 from experiments import sweep, tables
-from op3mjx import run_io
+from op3mjx import run_io, train
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -248,7 +248,7 @@ def test_cells_cut_mid_training_run_first(tmp_path, capsys):
     (cells["a2c_raw_s0"] / "checkpoints" / "2").mkdir(parents=True)
     cells["ppo_raw_s0"].mkdir(parents=True)
     (cells["ppo_raw_s0"] / "summary.json").write_text(json.dumps({"eval": {}}))  # trained, records not yet: still to do
-    assert sweep.checkpointed_update(cells["a2c_wavelet_s0"]) == 3
+    assert train.checkpointed_update(cells["a2c_wavelet_s0"]) == 3
     assert [c.name for c in sweep.cells_to_run(plan)] == ["a2c_raw_s0", "a2c_wavelet_s0", "ppo_raw_s0",
                                                         "ppo_wavelet_s0"]
     assert sweep.main([*args, "--dry-run"]) == 0
@@ -282,10 +282,6 @@ def _env():
     env["JAX_COMPILATION_CACHE_DIR"] = os.environ.get(
         "OP3MJX_TEST_JAX_CACHE", os.path.join(tempfile.gettempdir(), "op3mjx_test_jax_cache"))
     return env
-
-
-def read_cell_env_steps(run_dir: Path) -> int:
-    return json.loads((run_dir / "summary.json").read_text())["env_steps"]
 
 
 def _has_checkpoint(run_dir: Path) -> bool:
@@ -453,7 +449,7 @@ def test_merge_from_copies_only_finished_cells_of_the_same_sweep(killed_and_resu
     src = tmp_path / "device"  # what a cut device call brings back: one cell trained halfway, a stale lock
     shutil.copytree(done, src, ignore=shutil.ignore_patterns("checkpoints"))  # the tarball has no full ones
     (src / "cells" / "a2c_wavelet_s0" / "summary.json").unlink()
-    cut_at = sweep.checkpointed_update(src / "cells" / "a2c_wavelet_s0")  # its portable checkpoint's update
+    cut_at = train.checkpointed_update(src / "cells" / "a2c_wavelet_s0")  # its portable checkpoint's update
     assert cut_at >= 1
     (src / sweep.LOCK_FILE).write_text(str(os.getpid()))
     out = tmp_path / "here"  # this machine's copy: one cell finished, one attempt unfinished, no baseline yet
@@ -469,7 +465,7 @@ def test_merge_from_copies_only_finished_cells_of_the_same_sweep(killed_and_resu
         assert (out / "cells" / c / "summary.json").read_text() == (done / "cells" / c / "summary.json").read_text()
     assert (out / "cells" / "ppo_raw_s0" / "summary.json").stat().st_mtime_ns == kept
     cut = out / "cells" / "a2c_wavelet_s0"  # cut there: copied with its portable checkpoint, unfinished
-    assert sweep.checkpointed_update(cut) == cut_at and not (cut / "summary.json").exists()
+    assert train.checkpointed_update(cut) == cut_at and not (cut / "summary.json").exists()
     for c in ("ppo_wavelet_s0", "a2c_raw_s0"):  # copied without what only a resume or TensorBoard needs
         assert (done / "cells" / c / "tb").is_dir() and not (out / "cells" / c / "tb").exists()
         assert _has_checkpoint(done / "cells" / c) and not (out / "cells" / c / "checkpoints").exists()
@@ -490,7 +486,8 @@ def test_merge_from_copies_only_finished_cells_of_the_same_sweep(killed_and_resu
     log = capsys.readouterr().out
     assert "a2c/wavelet seed 0: resumed from checkpoint" in log and log.count("skipped (finished") == 3, log
     assert json.loads((cut / "config.json").read_text())["sessions"][-1]["resumed_from_update"] == cut_at
-    assert read_cell_env_steps(cut) == read_cell_env_steps(done / "cells" / "a2c_wavelet_s0")
+    assert (json.loads((cut / "summary.json").read_text())["env_steps"]
+            == json.loads((done / "cells" / "a2c_wavelet_s0" / "summary.json").read_text())["env_steps"])
     # again: nothing new; from another sweep's folder, a folder with no sweep, or --out itself: clear errors
     assert sweep.main([*E2E_ARGS, "--out", str(out), "--merge-from", str(src), "--no-figures"]) == 0
     assert "nothing new" in capsys.readouterr().out

@@ -241,7 +241,7 @@ def _checkpoint_due(current: int, total: int, eval_points: set,
 
 def _validate_common(num_timesteps, num_envs, episode_length, action_repeat,
                      num_evals, num_eval_envs, checkpoint_every, resume,
-                     checkpoint_dir, device_count, portable_checkpoint_dir=None):
+                     checkpoint_dir, device_count, portable_checkpoint_dir):
     for name, v in dict(num_envs=num_envs, episode_length=episode_length,
                         action_repeat=action_repeat).items():
         if not isinstance(v, (int, np.integer)) or v <= 0:
