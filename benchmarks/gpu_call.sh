@@ -4,11 +4,23 @@
 # tarball (rewritten after every command) plus the log.  Usage (from the repo root, wheels installed as
 # benchmarks/README.md says):
 #   bash benchmarks/gpu_call.sh LIMIT_S "python -m benchmarks.env_throughput ... --out \$RES/env" [LIMIT_S CMD ...]
-# $RES is a scratch results folder; the command strings are run with bash -c.
+# $RES is a scratch results folder; the command strings are run with bash -c.  RESTORE=TARBALL (an earlier
+# call's results.tar.gz, carried in an ignored folder) is unpacked into $RES first when $RES is empty, i.e.
+# on a fresh machine; on the warm machine of the earlier call $RES is kept as it was (full checkpoints too).
 set -u
 OUT=${OUT:?set OUT to the folder whose files come back}
 export RES=${RES:-/tmp/op3mjx_results}
 mkdir -p "$RES"
+if [ -n "${RESTORE:-}" ]; then
+  if [ -n "$(ls -A "$RES")" ]; then
+    echo "=== RESTORE=$RESTORE not used: $RES is not empty (a warm machine)"
+  elif [ -f "$RESTORE" ]; then
+    tar -xzf "$RESTORE" -C "$RES" || { echo "=== RESTORE=$RESTORE could not be unpacked" >&2; exit 2; }
+    echo "=== unpacked RESTORE=$RESTORE into $RES"
+  else
+    echo "=== RESTORE=$RESTORE is not a file" >&2; exit 2
+  fi
+fi
 export PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$RES/gpu.txt"
 while [ $# -ge 2 ]; do
