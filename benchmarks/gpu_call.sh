@@ -15,7 +15,8 @@ if [ -n "${RESTORE:-}" ]; then
   if [ -n "$(ls -A "$RES")" ]; then
     echo "=== RESTORE=$RESTORE not used: $RES is not empty (a warm machine)"
   elif [ -f "$RESTORE" ]; then
-    tar -xzf "$RESTORE" -C "$RES" || { echo "=== RESTORE=$RESTORE could not be unpacked" >&2; exit 2; }
+    tar -xzf "$RESTORE" -C "$RES" || {  # $RES was empty: leave it so, not half unpacked
+      find "$RES" -mindepth 1 -delete; echo "=== RESTORE=$RESTORE could not be unpacked" >&2; exit 2; }
     echo "=== unpacked RESTORE=$RESTORE into $RES"
   else
     echo "=== RESTORE=$RESTORE is not a file" >&2; exit 2

@@ -2,6 +2,7 @@
 
 Runs the script with bash on the CPU (nvidia-smi missing only leaves gpu.txt empty)."""
 
+import os
 import pathlib
 import subprocess
 import tarfile
@@ -77,13 +78,22 @@ def test_restore_leaves_a_warm_machines_results_as_they_are(tmp_path):
     assert "not used" in proc.stdout
 
 
-@pytest.mark.parametrize("make", ["missing", "corrupt"])
+@pytest.mark.parametrize("make", ["missing", "corrupt", "truncated"])
 def test_restore_of_a_missing_or_corrupt_tarball_stops_before_any_command(tmp_path, make):
     restore = tmp_path / "prev.tar.gz"
     if make == "corrupt":
         restore.write_bytes(b"not a tarball")
+    elif make == "truncated":  # a call cut while copying: the first files unpack, then tar fails
+        earlier = tmp_path / "earlier"
+        _write(earlier / "a" / "small.txt")
+        _write(earlier / "b" / "big.bin", os.urandom(1 << 20).hex())
+        with tarfile.open(restore, "w:gz") as tar:
+            tar.add(earlier / "a", arcname="a")
+            tar.add(earlier / "b", arcname="b")
+        restore.write_bytes(restore.read_bytes()[: restore.stat().st_size // 2])
     res = tmp_path / "res"
     proc, out = _gpu_call(tmp_path, res, "30", "touch $RES/ran", restore=restore)
     assert proc.returncode == 2
     assert "RESTORE" in proc.stderr
     assert not (res / "ran").exists() and not (out / "results.tar.gz").exists()
+    assert not res.exists() or not any(res.iterdir())  # not left half unpacked
