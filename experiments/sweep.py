@@ -427,13 +427,12 @@ def run_baseline(out: Path, run_config, eval_episodes: int, eval_seed: int) -> d
 def run_cell(cell: Cell, out: Path, progress: bool) -> dict:
     """Trains (or resumes, or skips) one cell, then writes its figure records if it is a record cell."""
     from op3mjx import train
-    from op3mjx.train import checkpointed_update
     cfg = cell.run_config
     run_dir = Path(cfg.out_dir)
     status = "skipped (finished)"
     t0 = time.time()
     if read_cell_summary(run_dir) is None:
-        status = "resumed from checkpoint" if checkpointed_update(run_dir) else "trained"
+        status = "resumed from checkpoint" if train.checkpointed_update(run_dir) else "trained"
         train.run(cfg, progress=progress)
     rec_json = out / RECORDS_DIR / f"{cell.name}.json"
     if cell.record and not record_done(rec_json):
@@ -543,7 +542,7 @@ def merge_cells(plan: Plan, src: Path) -> list[str]:
     kill leaves no half-copied cell that reads as finished; an unfinished attempt in plan.out is replaced.
     Returns the names of the cells copied (a cut one as 'NAME (cut at update K)')."""
     from op3mjx.train import CHECKPOINT_SUBDIR, PORTABLE_CHECKPOINT_SUBDIR, TB_DIR, checkpointed_update
-    copied = []
+    copied, records = [], []  # records: of the finished cells copied
     for cell in sorted(plan.cells, key=_cell_order):
         there, here = src / CELLS_DIR / cell.name, Path(cell.run_config.out_dir)
         finished = read_cell_summary(there) is not None
@@ -564,7 +563,8 @@ def merge_cells(plan: Plan, src: Path) -> list[str]:
         os.replace(tmp, here)
         shutil.rmtree(old, ignore_errors=True)
         copied.append(cell.name if finished else f"{cell.name} (cut at update {cut_at})")
-    records = [c.name for c in plan.cells if c.record and c.name in copied]  # records of the finished cells copied
+        if finished and cell.record:
+            records.append(cell.name)
     baseline = not (plan.out / BASELINE_FILE).is_file() and (src / BASELINE_FILE).is_file()
     (plan.out / RECORDS_DIR).mkdir(parents=True, exist_ok=True)
     for name in records + [BASELINE_RECORD] * baseline:  # the .npz first: record_done() needs both
