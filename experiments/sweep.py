@@ -50,6 +50,7 @@ Outputs in OUT (default results/sweep_<preset>/):
   baseline.json   the default gait's evaluation
   records/*.npz   per-step records (acc windows, gait parameters, trunk x) of evaluation episode 0
   cells/*/        the train.run directories; logs/*.log  per-cell output when cells run in parallel
+  cells/*/policy_export/  each finished cell's policy for op3mjx.deploy (a robot's CPU), checked on export
 
 Exit codes: 0 done; 2 bad input or an OUT conflict (message on stderr); 1 a cell failed.
 """
@@ -81,6 +82,7 @@ CONFIG_FILE, SUMMARY_CSV, SUMMARY_MD, BASELINE_FILE = "config.json", "summary.cs
 # the physics of sweeps whose settings predate their "sim" entry: scene.SimConfig's defaults before 2026-12-20
 LEGACY_SIM_CHANGES = {"iterations": 2, "eulerdamp": True}
 CELLS_DIR, RECORDS_DIR, FIGURES_DIR, LOGS_DIR = "cells", "records", "figures", "logs"
+POLICY_EXPORT_DIR = "policy_export"  # in each cell: its trained policy as an op3mjx.deploy folder
 BASELINE_RECORD = "default_gait"
 
 
@@ -452,7 +454,27 @@ def run_cell(cell: Cell, out: Path, progress: bool) -> dict:
                                      "seed": cell.seed, "eval": eval_summary, "eval_episodes": cfg.eval_episodes,
                                      "eval_seed": cfg.eval_seed, "eval_time_s": time.time() - t1})
         status += " + records"
+    if export_cell_policy(run_dir):
+        status += " + policy export"
     return {"cell": cell.name, "status": status, "seconds": time.time() - t0}
+
+
+def export_cell_policy(run_dir: Path) -> bool:
+    """Writes run_dir/POLICY_EXPORT_DIR: the finished cell's trained policy as an op3mjx.deploy folder
+    (policy.json + weights.npz, ~40 KB for the paper's network; no ONNX), which op3mjx.export checks against
+    the run's policy_check.npz. A sweep folder can keep these where the params (~1.2 MB, the value network
+    included) are left out. Lands by a rename (no half-written folder). False when there is nothing to do:
+    already there, or no params (a cell finished before this step existed, or merged without its weights)."""
+    from op3mjx import deploy, export, networks
+    target = run_dir / POLICY_EXPORT_DIR
+    if (target / deploy.POLICY_FILE).is_file() or not (run_dir / networks.PARAMS_FILE).is_file():
+        return False
+    tmp = run_dir / f".{POLICY_EXPORT_DIR}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)  # of a kill midway
+    export.export_run(run_dir, tmp, onnx=False)
+    shutil.rmtree(target, ignore_errors=True)  # a folder without policy.json: not a valid export
+    os.replace(tmp, target)
+    return True
 
 
 def read_cell_summary(run_dir: Path) -> dict | None:

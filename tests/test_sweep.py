@@ -22,6 +22,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from experiments import paper_results as paper
@@ -379,6 +380,12 @@ def test_sweep_writes_every_output(killed_and_resumed):
         assert r["training_time_s"] > 0 and r["env_steps"] >= 32
         # over all the cell's sessions (a resumed cell's is more than its last session's)
         assert r["training_time_s"] == pytest.approx(summary["training_time_total_s"])
+        # its policy, exported for a robot's CPU, acts as the trained one did on the run's check observations
+        from op3mjx import deploy
+        policy = deploy.Policy.load(out / r["run_dir"] / sweep.POLICY_EXPORT_DIR)
+        assert (policy.algo, policy.preprocessing) == (r["algo"], r["preprocess"])
+        with np.load(out / r["run_dir"] / "policy_check.npz") as z:
+            np.testing.assert_allclose(policy.action(z["obs"]), z["actions"], atol=1e-4)
     md = (out / "summary.md").read_text()
     assert "## Table 3 (ours). PPO" in md and "## Table 5 (ours). A2C" in md and "## Claims of section 4.1" in md
     assert "0.831738" in md and "NOT the paper-scale result" in md
@@ -391,7 +398,6 @@ def test_sweep_writes_every_output(killed_and_resumed):
     assert {"reward_curves.png", "acc_raw.png", "acc_wavelet.png", "gait_params.png", "success_rate.png",
             "acc_std_avg.png"} <= figs
     for name in ("ppo_raw_s0", "ppo_wavelet_s0", "default_gait"):  # figure records: PPO per preprocessing
-        import numpy as np
         with np.load(out / "records" / f"{name}.npz") as z:
             assert z["acc"].shape[1:] == (128, 3) and z["gait"].shape[1:] == (6,)
             assert z["acc"].shape[0] == z["active"].shape[0] == 8  # episode_steps of the smoke preset
