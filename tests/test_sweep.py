@@ -27,7 +27,7 @@ import pytest
 
 from experiments import paper_results as paper
 from experiments import sweep, tables
-from op3mjx import run_io, train
+from op3mjx import deploy, run_io, train
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -381,7 +381,6 @@ def test_sweep_writes_every_output(killed_and_resumed):
         # over all the cell's sessions (a resumed cell's is more than its last session's)
         assert r["training_time_s"] == pytest.approx(summary["training_time_total_s"])
         # its policy, exported for a robot's CPU, acts as the trained one did on the run's check observations
-        from op3mjx import deploy
         policy = deploy.Policy.load(out / r["run_dir"] / sweep.POLICY_EXPORT_DIR)
         assert (policy.algo, policy.preprocessing) == (r["algo"], r["preprocess"])
         with np.load(out / r["run_dir"] / "policy_check.npz") as z:
