@@ -32,9 +32,21 @@ while [ $# -ge 2 ]; do
   echo "=== rc=${PIPESTATUS[0]} after $(( $(date +%s) - t0 )) s"
   # after every command, so a call cut off by its own limit still brings back what was done; without
   # full training checkpoints (~0.9 GB at 8192 envs: that does not come back) but with the portable ones
-  # (the learner state alone, a few MB) of runs that did not finish, which a later call resumes from
-  excl=(--exclude=log.txt --exclude=checkpoints)
-  while IFS= read -r d; do excl+=("--exclude=./${d#"$RES"/}/checkpoints_portable"); done \
-    < <(find "$RES" -name summary.json -printf '%h\n')
-  tar -czf "$OUT/results.tar.gz.tmp" -C "$RES" "${excl[@]}" . && mv "$OUT/results.tar.gz.tmp" "$OUT/results.tar.gz"
+  # (the learner state alone, a few MB) of runs that did not finish, which a later call resumes from;
+  # without the weights of finished runs (params.msgpack, 1.2-1.5 MB each: the sweep exported them to
+  # policy_export/) and TensorBoard files, both ignored by git
+  excl=(--exclude=log.txt --exclude=checkpoints --exclude=tb)
+  while IFS= read -r d; do
+    excl+=("--exclude=./${d#"$RES"/}/checkpoints_portable")
+    [ -d "$d/policy_export" ] && excl+=("--exclude=./${d#"$RES"/}/params.msgpack")
+  done < <(find "$RES" -name summary.json -printf '%h\n')
+  tar -czf "$OUT/results.tar.gz.tmp" -C "$RES" "${excl[@]}" . || continue
+  if [ "$(stat -c %s "$OUT/results.tar.gz.tmp")" -le $((15 * 1024 * 1024)) ]; then
+    mv "$OUT/results.tar.gz.tmp" "$OUT/results.tar.gz" && rm -f "$OUT"/results.tar.gz.part*
+  else  # a file over 16 MiB does not come back: parts, joined by cat results.tar.gz.part* > results.tar.gz
+    split -b 15M -d -a 2 "$OUT/results.tar.gz.tmp" "$OUT/results.tar.gz.new" && rm "$OUT/results.tar.gz.tmp"
+    rm -f "$OUT"/results.tar.gz "$OUT"/results.tar.gz.part*
+    for f in "$OUT"/results.tar.gz.new*; do mv "$f" "${f/results.tar.gz.new/results.tar.gz.part}"; done
+    echo "=== results.tar.gz in $(ls "$OUT"/results.tar.gz.part* | wc -l) parts: cat results.tar.gz.part* > results.tar.gz"
+  fi
 done 2>&1 | tee "$RES/log.txt" "$OUT/log.txt"

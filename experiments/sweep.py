@@ -52,6 +52,12 @@ Outputs in OUT (default results/sweep_<preset>/):
   cells/*/        the train.run directories; logs/*.log  per-cell output when cells run in parallel
   cells/*/policy_export/  each finished cell's policy for op3mjx.deploy (a robot's CPU), checked on export
 
+Several GPUs (one host): the cells run one per GPU, each in a worker process that sees only its GPU
+(CUDA_VISIBLE_DEVICES, the GPUs the sweep was given), at most --jobs at a time; the sweep's own process
+then runs with XLA_PYTHON_CLIENT_PREALLOCATE=false and each worker preallocates 45% of its GPU (enough for
+the paper preset; the next cell's worker may start before the last one's memory is freed). --jobs 1 runs
+the cells one after another, each spread over all GPUs (train.run's data-parallel mode).
+
 Exit codes: 0 done; 2 bad input or an OUT conflict (message on stderr); 1 a cell failed.
 """
 
@@ -65,6 +71,7 @@ import json
 import os
 import shlex
 import shutil
+import subprocess
 import sys
 import threading
 import time
@@ -107,7 +114,8 @@ class Preset:
     algo_overrides: dict[str, tuple[tuple[str, Any], ...]]  # per algorithm, op3mjx.run_config.RunConfig.algo_overrides
     record: str  # which cells get per-step records for the figures: "all" (first seed of every
     # algorithm x preprocessing) or "one_per_preprocess" (first seed of one algorithm, PPO if swept)
-    jobs: int  # cells run at a time (processes; >1 only sensible on CPU, where compiles are single-threaded)
+    jobs: int  # cells run at a time on a CPU (processes: compiles are single-threaded); on a host of several
+    # GPUs the default is one cell per GPU (device_slots)
 
 
 _TINY = (("unroll_length", 4),)
@@ -223,6 +231,59 @@ def configure_jax_environment(cache_dir: str | None) -> dict:
             "JAX_COMPILATION_CACHE_DIR": os.environ.get("JAX_COMPILATION_CACHE_DIR")}
 
 
+def probe_backend() -> tuple[str, int] | None:
+    """(jax's default backend, its local device count), without initialising a backend in this process.
+
+    ('cpu', 0) when no GPU plugin is installed or JAX_PLATFORMS is cpu; else asked of a child process (a
+    few seconds), so that this one can still choose the GPU memory settings it starts with (see
+    device_slots). None if the child fails."""
+    if os.environ.get("JAX_PLATFORMS", "").strip().lower() == "cpu" or not _gpu_plugin_installed():
+        return "cpu", 0
+    code = "import jax; print('backend', jax.default_backend(), jax.local_device_count())"
+    try:
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                           env=dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false"))
+        line = [ln for ln in r.stdout.splitlines() if ln.startswith("backend ")][-1]
+        _, backend, count = line.split()
+        return backend, int(count)
+    except (OSError, subprocess.SubprocessError, IndexError, ValueError) as e:
+        _log(f"could not ask a child process for the jax backend ({type(e).__name__}: {e}); cells run one "
+             "at a time in this process")
+        return None
+
+
+# a worker's share of its GPU's memory when cells run one per GPU: the next cell's worker may start on a
+# GPU before the last one's process has let go of its memory; a paper-scale cell needs < 10 GB of 80
+WORKER_GPU_MEM_FRACTION = "0.45"
+
+
+def device_slots(backend: str, n_devices: int, jobs_requested: int | None, preset_jobs: int,
+                 visible: str | None) -> tuple[int, tuple[str, ...], str | None]:
+    """How many cells run at a time, and on which GPUs: (jobs, gpu ids, a note to print or None).
+
+    CPU: --jobs or the preset's (worker processes). One accelerator: 1 (cells would compete for it). A
+    host of several GPUs: one cell per GPU, each worker process seeing only its GPU (CUDA_VISIBLE_DEVICES
+    = one id of `visible`, the sweep's own CUDA_VISIBLE_DEVICES, else of 0..n-1), at most --jobs at a time;
+    --jobs 1 runs the cells one after another in this process, each spread over every GPU (data-parallel,
+    as train.run does with several local devices)."""
+    if backend == "cpu":
+        return jobs_requested or preset_jobs, (), None
+    if n_devices <= 1:
+        note = (f"--jobs {jobs_requested} on a {backend} backend of one device: cells would compete for it; "
+                "using 1") if jobs_requested and jobs_requested > 1 else None
+        return 1, (), note
+    ids = tuple(v.strip() for v in (visible or "").split(",") if v.strip())[:n_devices]
+    if len(ids) < n_devices:
+        ids = tuple(str(i) for i in range(n_devices))
+    jobs = min(jobs_requested or n_devices, n_devices)
+    if jobs == 1:
+        return 1, (), f"--jobs 1 on {n_devices} {backend} devices: one cell at a time, spread over all of them"
+    note = f"{n_devices} {backend} devices: {jobs} cells at a time, one per GPU ({','.join(ids)})"
+    if jobs_requested and jobs_requested > n_devices:
+        note += f"; --jobs {jobs_requested} is more than the GPUs"
+    return jobs, ids, note
+
+
 # ------------------------------------------------------------------------------------------ planning ---
 
 @dataclasses.dataclass(frozen=True)
@@ -251,6 +312,8 @@ class Plan:
     cells: tuple[Cell, ...]
     jobs: int
     small_scale: bool
+    gpus: tuple[str, ...] = ()  # one cell per GPU in worker processes (device_slots); () on a CPU / one GPU
+    user_gpu_env: dict = dataclasses.field(default_factory=dict)  # XLA_PYTHON_CLIENT_* as the user set them
 
 
 def resolve_settings(args: argparse.Namespace, preset_name: str) -> tuple[dict, dict, int]:
@@ -366,7 +429,7 @@ def write_config(plan: Plan, argv: list[str], env_vars: dict) -> dict:
     info = provenance.environment_info()
     sessions = list(old.get("sessions", []))
     sessions.append({"started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "argv": argv, "grid": plan.grid,
-                     "jobs": plan.jobs, **env_vars})
+                     "jobs": plan.jobs, "gpus": list(plan.gpus), **env_vars})
     config = {
         "format": FORMAT, "preset": plan.preset, "small_scale": plan.small_scale,
         "preset_description": PRESETS[plan.preset].description,
@@ -652,9 +715,36 @@ def _watch_parent(parent: int) -> None:
     threading.Thread(target=watch, daemon=True).start()
 
 
-def _worker_init(parent: int) -> None:
+_worker_gpu: tuple[Any, str] | None = None  # (the free-GPU queue, this worker's GPU id) in a GPU worker
+
+
+def claim_gpu(free_gpus, env: dict[str, str | None]) -> str:
+    """Takes a GPU id from `free_gpus` (a queue) for this process, before jax starts in it: sets
+    CUDA_VISIBLE_DEVICES to it and `env` (None: unset). release_gpu gives it back."""
+    global _worker_gpu
+    gpu = free_gpus.get(timeout=3600)
+    for key, value in env.items():
+        if value is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = value
+    os.environ["CUDA_VISIBLE_DEVICES"] = gpu
+    _worker_gpu = (free_gpus, gpu)
+    return gpu
+
+
+def release_gpu() -> None:
+    global _worker_gpu
+    if _worker_gpu is not None:
+        free_gpus, gpu = _worker_gpu
+        _worker_gpu = None
+        free_gpus.put(gpu)
+
+
+def _worker_init(parent: int, free_gpus=None, gpu_env: dict | None = None) -> None:
     _watch_parent(parent)
-    print(f"[sweep] worker process {os.getpid()} ready", flush=True)
+    where = f" on GPU {claim_gpu(free_gpus, gpu_env or {})}" if free_gpus is not None else ""
+    print(f"[sweep] worker process {os.getpid()} ready{where}", flush=True)
 
 
 def _worker_job(kind: str, payload: dict, log_path: str) -> dict:
@@ -679,6 +769,7 @@ def _worker_job(kind: str, payload: dict, log_path: str) -> dict:
         os.dup2(saved[0], 1)
         os.dup2(saved[1], 2)
         os.close(fd)
+        release_gpu()  # the worker exits next (one cell per process); the next one may take its GPU
 
 
 class _Progress:
@@ -783,11 +874,18 @@ def execute(plan: Plan, config: dict, baseline_run_config) -> list[str]:
     import multiprocessing as mp
     (plan.out / LOGS_DIR).mkdir(parents=True, exist_ok=True)
     _log(f"running {jobs} cells at a time in worker processes; each cell's output: {plan.out / LOGS_DIR}/<cell>.log")
+    ctx = mp.get_context("spawn")
+    initargs: tuple = (os.getpid(),)
+    if plan.gpus:  # each worker takes a free GPU before its jax starts and gives it back when its cell ends
+        free_gpus = ctx.Queue()
+        for gpu in plan.gpus:
+            free_gpus.put(gpu)
+        initargs += (free_gpus, worker_gpu_env(plan.user_gpu_env))
     # One fresh process per cell: a long-lived worker accumulates every cell's compiled XLA programs, and
     # on CPU their code mappings run into the kernel's map-count limit after a few cells ("LLVM
     # compilation error: Cannot allocate memory", then a crash), seen with the cpu preset on 2 cores.
-    pool = cf.ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"), max_tasks_per_child=1,
-                                  initializer=_worker_init, initargs=(os.getpid(),))
+    pool = cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, max_tasks_per_child=1,
+                                  initializer=_worker_init, initargs=initargs)
     futures = {}
     try:
         if need_baseline:
@@ -840,6 +938,15 @@ def execute(plan: Plan, config: dict, baseline_run_config) -> list[str]:
     return failures
 
 
+def worker_gpu_env(user_env: dict) -> dict[str, str | None]:
+    """The GPU memory settings of a GPU worker from the XLA_PYTHON_CLIENT_* variables as the user set them
+    (the sweep's own process runs with preallocation off, main): theirs, else a preallocated
+    WORKER_GPU_MEM_FRACTION of its GPU. None: unset."""
+    return {"XLA_PYTHON_CLIENT_PREALLOCATE": user_env.get("XLA_PYTHON_CLIENT_PREALLOCATE"),
+            "XLA_PYTHON_CLIENT_MEM_FRACTION": user_env.get("XLA_PYTHON_CLIENT_MEM_FRACTION")
+            or WORKER_GPU_MEM_FRACTION}
+
+
 def _drop_compiled_programs() -> None:
     """Frees the finished cell's compiled programs (the next cell compiles its own; the persistent cache
     keeps them on disk)."""
@@ -872,8 +979,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="output folder (default results/sweep_<preset>)")
     p.add_argument("--preset", choices=tuple(PRESETS),
                    help="sizes (default: cpu without a GPU, paper with one)")
-    p.add_argument("--jobs", type=int, help="cells run at a time, in worker processes (default: the preset's; "
-                                            "2 on CPU presets, 1 for paper)")
+    p.add_argument("--jobs", type=int, help="cells run at a time, in worker processes (default on a CPU: the "
+                                            "preset's, 2 for smoke and cpu, 1 for paper; on a host of several "
+                                            "GPUs: one cell per GPU; one GPU: 1)")
     p.add_argument("--jax-cache", default=os.path.join("~", ".cache", "op3mjx", "jax_cache"),
                    help="JAX persistent compilation cache folder, or 'none' (default %(default)s; "
                         "JAX_COMPILATION_CACHE_DIR takes precedence)")
@@ -931,21 +1039,27 @@ def main(argv: list[str] | None = None) -> int:
     env_vars = configure_jax_environment(args.jax_cache)
     try:
         preset = args.preset
-        # bad names fail here, before jax is even initialised
-        if preset is None:
-            resolve_settings(args, "cpu")
+        resolve_settings(args, preset or "cpu")  # bad names fail here, before jax is even initialised
+        probe = probe_backend()
+        if probe is None:
             import jax
-            preset = "cpu" if jax.default_backend() == "cpu" else "paper"
-            _log(f"no --preset: jax backend is {jax.default_backend()!r}, so preset {preset!r}")
-        plan = make_plan(args, preset)
+            probe = jax.default_backend(), 1  # initialised here: no worker can choose its GPU any more
+        backend, n_devices = probe
+        if preset is None:
+            preset = "cpu" if backend == "cpu" else "paper"
+            _log(f"no --preset: jax backend is {backend!r}, so preset {preset!r}")
+        jobs, gpus, note = device_slots(backend, n_devices, args.jobs, PRESETS[preset].jobs,
+                                        os.environ.get("CUDA_VISIBLE_DEVICES"))
+        user_gpu_env = {k: os.environ.get(k) for k in ("XLA_PYTHON_CLIENT_PREALLOCATE",
+                                                       "XLA_PYTHON_CLIENT_MEM_FRACTION")}
+        if gpus:  # this process plans and reports only: it must not take the GPUs' memory from the workers
+            os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"  # (before make_plan starts jax here)
+        plan = dataclasses.replace(make_plan(args, preset), jobs=jobs, gpus=gpus, user_gpu_env=user_gpu_env)
     except SweepError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    import jax
-    backend = jax.default_backend()
-    if plan.jobs > 1 and backend != "cpu":
-        _log(f"--jobs {plan.jobs} on a {backend} backend: cells would compete for the accelerator; using 1")
-        plan = dataclasses.replace(plan, jobs=1)
+    if note:
+        _log(note)
     s, g = plan.settings, plan.grid
     _log(f"preset {plan.preset}: {len(g['algos'])} algorithms x {len(g['preprocess'])} preprocessings x "
          f"{len(g['seeds'])} seed(s) = {len(plan.cells)} cells + the default-gait baseline; terrain {s['terrain']}, "

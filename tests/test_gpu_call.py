@@ -49,6 +49,34 @@ def test_tarball_leaves_out_full_checkpoints_and_finished_runs_portable_ones(tmp
     assert "=== rc=0" in (out / "log.txt").read_text()
 
 
+def test_tarball_leaves_out_exported_runs_weights_and_tensorboard_files(tmp_path):
+    res = tmp_path / "res"
+    cmd = ("for c in done cut; do mkdir -p $RES/paper/cells/$c/tb; echo w > $RES/paper/cells/$c/params.msgpack; "
+           "echo e > $RES/paper/cells/$c/tb/events; done; mkdir -p $RES/paper/cells/done/policy_export && "
+           "echo p > $RES/paper/cells/done/policy_export/weights.npz && echo {} > $RES/paper/cells/done/summary.json")
+    proc, out = _gpu_call(tmp_path, res, "30", cmd)
+    assert proc.returncode == 0, proc.stderr
+    members = _members(out / "results.tar.gz")
+    assert {"paper/cells/done/policy_export/weights.npz", "paper/cells/cut/params.msgpack"} <= members
+    assert "paper/cells/done/params.msgpack" not in members  # exported: its policy comes back
+    assert not any("/tb/" in m for m in members)
+
+
+def test_a_tarball_over_the_file_limit_comes_back_in_parts(tmp_path):
+    res = tmp_path / "res"
+    small = "echo a > $RES/a.txt"
+    big = "head -c 17000000 /dev/urandom > $RES/big.bin"  # incompressible: > 16 MiB, the limit of one file
+    proc, out = _gpu_call(tmp_path, res, "30", small, "30", big)
+    assert proc.returncode == 0, proc.stderr
+    parts = sorted(out.glob("results.tar.gz.part*"))
+    assert len(parts) == 2 and not (out / "results.tar.gz").exists()  # the earlier whole one is gone
+    assert all(p.stat().st_size <= 16 * 1024 * 1024 for p in parts)
+    joined = tmp_path / "joined.tar.gz"
+    joined.write_bytes(b"".join(p.read_bytes() for p in parts))
+    assert {"a.txt", "big.bin"} <= _members(joined)
+    assert "in 2 parts" in proc.stdout
+
+
 def test_restore_unpacks_an_earlier_tarball_into_an_empty_results_folder(tmp_path):
     earlier = tmp_path / "earlier"
     _write(earlier / "paper" / "cells" / "cut" / "checkpoints_portable" / "5" / "state", "learner")

@@ -210,6 +210,46 @@ def test_unknown_names_are_clear_errors_before_any_work(tmp_path, capsys):
     assert not out.exists()
 
 
+# ------------------------------------------------------------------------------------- devices ---
+
+def test_cells_run_one_per_gpu_on_a_host_of_several():
+    assert sweep.device_slots("cpu", 0, None, 2, None) == (2, (), None)  # CPU: the preset's processes
+    assert sweep.device_slots("cpu", 0, 3, 2, "0,1") == (3, (), None)
+    assert sweep.device_slots("gpu", 1, None, 1, None) == (1, (), None)
+    jobs, gpus, note = sweep.device_slots("gpu", 1, 2, 1, None)
+    assert (jobs, gpus) == (1, ()) and "compete" in note
+    jobs, gpus, note = sweep.device_slots("gpu", 4, None, 1, None)  # default: every GPU, one cell each
+    assert (jobs, gpus) == (4, ("0", "1", "2", "3")) and "one per GPU" in note
+    assert sweep.device_slots("gpu", 4, 2, 1, None)[:2] == (2, ("0", "1", "2", "3"))
+    jobs, gpus, note = sweep.device_slots("gpu", 2, 8, 1, "5, 7")  # the GPUs the sweep was given
+    assert (jobs, gpus) == (2, ("5", "7")) and "more than the GPUs" in note
+    jobs, gpus, note = sweep.device_slots("gpu", 4, 1, 1, None)  # one cell at a time over all GPUs
+    assert (jobs, gpus) == (1, ()) and "spread over all" in note
+
+
+def test_a_gpu_worker_takes_a_free_gpu_and_gives_it_back():
+    import queue
+    saved = dict(os.environ)
+    free = queue.Queue()
+    for gpu in ("3", "5"):
+        free.put(gpu)
+    try:
+        os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"  # as the sweep's own process runs
+        env = sweep.worker_gpu_env({"XLA_PYTHON_CLIENT_PREALLOCATE": None})
+        assert sweep.claim_gpu(free, env) == "3"
+        assert os.environ["CUDA_VISIBLE_DEVICES"] == "3" and free.qsize() == 1
+        assert "XLA_PYTHON_CLIENT_PREALLOCATE" not in os.environ  # the user's (unset): preallocated
+        assert os.environ["XLA_PYTHON_CLIENT_MEM_FRACTION"] == sweep.WORKER_GPU_MEM_FRACTION
+        sweep.release_gpu()
+        sweep.release_gpu()  # given back once only
+        assert sorted(free.get_nowait() for _ in range(free.qsize())) == ["3", "5"]
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
+    assert sweep.worker_gpu_env({"XLA_PYTHON_CLIENT_MEM_FRACTION": "0.3", "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
+                                ) == {"XLA_PYTHON_CLIENT_PREALLOCATE": "false", "XLA_PYTHON_CLIENT_MEM_FRACTION": "0.3"}
+
+
 def test_out_folder_of_another_sweep_is_refused(tmp_path, capsys):
     out = tmp_path / "sw"
     out.mkdir()
