@@ -53,10 +53,11 @@ Outputs in OUT (default results/sweep_<preset>/):
   cells/*/policy_export/  each finished cell's policy for op3mjx.deploy (a robot's CPU), checked on export
 
 Several GPUs (one host): the cells run one per GPU, each in a worker process that sees only its GPU
-(CUDA_VISIBLE_DEVICES, the GPUs the sweep was given), at most --jobs at a time; the sweep's own process
-then runs with XLA_PYTHON_CLIENT_PREALLOCATE=false and each worker preallocates 45% of its GPU (enough for
-the paper preset; the next cell's worker may start before the last one's memory is freed). --jobs 1 runs
-the cells one after another, each spread over all GPUs (train.run's data-parallel mode).
+(CUDA_VISIBLE_DEVICES, the GPUs the sweep was given), at most --jobs at a time. The sweep's own process,
+which plans, validates and reports, sees the first of them only and runs with
+XLA_PYTHON_CLIENT_PREALLOCATE=false; each worker preallocates 45% of its GPU (enough for the paper preset;
+the next cell's worker may start before the last one's memory is freed); config.json's sessions list the
+GPUs. --jobs 1 runs the cells one after another, each spread over all GPUs (train.run's data-parallel mode).
 
 Exit codes: 0 done; 2 bad input or an OUT conflict (message on stderr); 1 a cell failed.
 """
@@ -1052,8 +1053,9 @@ def main(argv: list[str] | None = None) -> int:
                                         os.environ.get("CUDA_VISIBLE_DEVICES"))
         user_gpu_env = {k: os.environ.get(k) for k in ("XLA_PYTHON_CLIENT_PREALLOCATE",
                                                        "XLA_PYTHON_CLIENT_MEM_FRACTION")}
-        if gpus:  # this process plans and reports only: it must not take the GPUs' memory from the workers
-            os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"  # (before make_plan starts jax here)
+        if gpus:  # this process plans and reports only: it must not take the GPUs' memory from the workers,
+            # and it validates the cells as a worker sees them, on one GPU (before make_plan starts jax here)
+            os.environ.update(XLA_PYTHON_CLIENT_PREALLOCATE="false", CUDA_VISIBLE_DEVICES=gpus[0])
         plan = dataclasses.replace(make_plan(args, preset), jobs=jobs, gpus=gpus, user_gpu_env=user_gpu_env)
     except SweepError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -227,6 +227,17 @@ def test_cells_run_one_per_gpu_on_a_host_of_several():
     assert (jobs, gpus) == (1, ()) and "spread over all" in note
 
 
+def test_on_several_gpus_the_sweep_process_keeps_to_one_without_preallocating(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(sweep, "probe_backend", lambda: ("gpu", 2))  # what a host of two GPUs answers
+    for key in ("CUDA_VISIBLE_DEVICES", "XLA_PYTHON_CLIENT_PREALLOCATE"):  # undone after the test
+        monkeypatch.setenv(key, "")
+        monkeypatch.delenv(key)
+    assert sweep.main(["--preset", "smoke", "--algos", "ppo", "--preprocess", "raw", "--out", str(tmp_path / "sw"),
+                       "--dry-run"]) == 0
+    assert "2 cells at a time, one per GPU (0,1)" in capsys.readouterr().out
+    assert os.environ["CUDA_VISIBLE_DEVICES"] == "0" and os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
+
+
 def test_a_gpu_worker_takes_a_free_gpu_and_gives_it_back():
     import queue
     saved = dict(os.environ)
