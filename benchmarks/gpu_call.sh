@@ -43,9 +43,9 @@ while [ $# -ge 2 ]; do
   tar -czf "$OUT/results.tar.gz.tmp" -C "$RES" "${excl[@]}" . || continue
   if [ "$(stat -c %s "$OUT/results.tar.gz.tmp")" -le $((15 * 1024 * 1024)) ]; then
     mv "$OUT/results.tar.gz.tmp" "$OUT/results.tar.gz" && rm -f "$OUT"/results.tar.gz.part*
-  else  # a file over 16 MiB does not come back: parts, joined by cat results.tar.gz.part* > results.tar.gz
-    split -b 15M -d -a 2 "$OUT/results.tar.gz.tmp" "$OUT/results.tar.gz.new" && rm "$OUT/results.tar.gz.tmp"
-    rm -f "$OUT"/results.tar.gz "$OUT"/results.tar.gz.part*
+  # a file over 16 MiB does not come back: parts, joined by cat results.tar.gz.part* > results.tar.gz
+  elif split -b 15M -d -a 2 "$OUT/results.tar.gz.tmp" "$OUT/results.tar.gz.new"; then
+    rm -f "$OUT/results.tar.gz.tmp" "$OUT"/results.tar.gz "$OUT"/results.tar.gz.part*
     for f in "$OUT"/results.tar.gz.new*; do mv "$f" "${f/results.tar.gz.new/results.tar.gz.part}"; done
     echo "=== results.tar.gz in $(ls "$OUT"/results.tar.gz.part* | wc -l) parts: cat results.tar.gz.part* > results.tar.gz"
   fi
