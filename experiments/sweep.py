@@ -235,11 +235,14 @@ def configure_jax_environment(cache_dir: str | None) -> dict:
 def probe_backend() -> tuple[str, int] | None:
     """(jax's default backend, its local device count), without initialising a backend in this process.
 
-    ('cpu', 0) when no GPU plugin is installed or JAX_PLATFORMS is cpu; else asked of a child process (a
-    few seconds), so that this one can still choose the GPU memory settings it starts with (see
-    device_slots). None if the child fails."""
-    if os.environ.get("JAX_PLATFORMS", "").strip().lower() == "cpu" or not _gpu_plugin_installed():
+    ('cpu', 0) when JAX_PLATFORMS is cpu; with a GPU plugin installed, asked of a child process (a few
+    seconds), so that this one can still choose the GPU memory settings it starts with (see
+    device_slots). None (this process asks jax itself, and runs cells one at a time) without a GPU
+    plugin or if the child fails."""
+    if os.environ.get("JAX_PLATFORMS", "").strip().lower() == "cpu":
         return "cpu", 0
+    if not _gpu_plugin_installed():
+        return None
     code = "import jax; print('backend', jax.default_backend(), jax.local_device_count())"
     try:
         r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
@@ -1043,8 +1046,8 @@ def main(argv: list[str] | None = None) -> int:
         resolve_settings(args, preset or "cpu")  # bad names fail here, before jax is even initialised
         probe = probe_backend()
         if probe is None:
-            import jax
-            probe = jax.default_backend(), 1  # initialised here: no worker can choose its GPU any more
+            import jax  # initialised here: were there GPUs, no worker could choose its own any more
+            probe = jax.default_backend(), 0 if jax.default_backend() == "cpu" else 1
         backend, n_devices = probe
         if preset is None:
             preset = "cpu" if backend == "cpu" else "paper"
