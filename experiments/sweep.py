@@ -317,7 +317,7 @@ class Plan:
     jobs: int
     small_scale: bool
     gpus: tuple[str, ...] = ()  # one cell per GPU in worker processes (device_slots); () on a CPU / one GPU
-    user_gpu_env: dict = dataclasses.field(default_factory=dict)  # XLA_PYTHON_CLIENT_* as the user set them
+    worker_env: dict = dataclasses.field(default_factory=dict)  # what a GPU worker sets (worker_gpu_env)
 
 
 def resolve_settings(args: argparse.Namespace, preset_name: str) -> tuple[dict, dict, int]:
@@ -884,7 +884,7 @@ def execute(plan: Plan, config: dict, baseline_run_config) -> list[str]:
         free_gpus = ctx.Queue()
         for gpu in plan.gpus:
             free_gpus.put(gpu)
-        initargs += (free_gpus, worker_gpu_env(plan.user_gpu_env))
+        initargs += (free_gpus, plan.worker_env)
     # One fresh process per cell: a long-lived worker accumulates every cell's compiled XLA programs, and
     # on CPU their code mappings run into the kernel's map-count limit after a few cells ("LLVM
     # compilation error: Cannot allocate memory", then a crash), seen with the cpu preset on 2 cores.
@@ -942,10 +942,10 @@ def execute(plan: Plan, config: dict, baseline_run_config) -> list[str]:
     return failures
 
 
-def worker_gpu_env(user_env: dict) -> dict[str, str | None]:
-    """The GPU memory settings of a GPU worker from the XLA_PYTHON_CLIENT_* variables as the user set them
-    (the sweep's own process runs with preallocation off, main): theirs, else a preallocated
-    WORKER_GPU_MEM_FRACTION of its GPU. None: unset."""
+def worker_gpu_env(user_env) -> dict[str, str | None]:
+    """The GPU memory settings of a GPU worker from the XLA_PYTHON_CLIENT_* variables of `user_env` (the
+    environment as the user set it; the sweep's own process then runs with preallocation off, main):
+    theirs, else a preallocated WORKER_GPU_MEM_FRACTION of its GPU. None: unset."""
     return {"XLA_PYTHON_CLIENT_PREALLOCATE": user_env.get("XLA_PYTHON_CLIENT_PREALLOCATE"),
             "XLA_PYTHON_CLIENT_MEM_FRACTION": user_env.get("XLA_PYTHON_CLIENT_MEM_FRACTION")
             or WORKER_GPU_MEM_FRACTION}
@@ -1054,12 +1054,11 @@ def main(argv: list[str] | None = None) -> int:
             _log(f"no --preset: jax backend is {backend!r}, so preset {preset!r}")
         jobs, gpus, note = device_slots(backend, n_devices, args.jobs, PRESETS[preset].jobs,
                                         os.environ.get("CUDA_VISIBLE_DEVICES"))
-        user_gpu_env = {k: os.environ.get(k) for k in ("XLA_PYTHON_CLIENT_PREALLOCATE",
-                                                       "XLA_PYTHON_CLIENT_MEM_FRACTION")}
+        worker_env = worker_gpu_env(os.environ) if gpus else {}
         if gpus:  # this process plans and reports only: it must not take the GPUs' memory from the workers,
             # and it validates the cells as a worker sees them, on one GPU (before make_plan starts jax here)
             os.environ.update(XLA_PYTHON_CLIENT_PREALLOCATE="false", CUDA_VISIBLE_DEVICES=gpus[0])
-        plan = dataclasses.replace(make_plan(args, preset), jobs=jobs, gpus=gpus, user_gpu_env=user_gpu_env)
+        plan = dataclasses.replace(make_plan(args, preset), jobs=jobs, gpus=gpus, worker_env=worker_env)
     except SweepError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
