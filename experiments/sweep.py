@@ -29,12 +29,13 @@ Presets (`PRESETS`; --terrain/--timesteps/--num-envs/--seeds/--eval-episodes/--e
 
 Resuming: rerun the same command. A finished cell (its summary.json exists) is skipped and its results read
 back; a cell killed mid-training resumes from its last checkpoint (train.run with resume=True), before any
-new cell starts (--dry-run lists the order); the baseline and the figure records are done once. Every file
-the sweep writes is atomic (tmp + os.replace). An OUT folder that holds a different sweep (other settings,
-the physics `scene.SimConfig` included: a folder written before 2026-12-20 ran in the old default) is
-refused; changing only the grid (algos, preprocess, seeds) in the same folder adds cells and reuses the
-finished ones (summary.csv/.md and the figures then cover the latest command's grid). A live sweep holds
-OUT/.sweep.lock; a second one in the same folder is refused.
+new cell starts (--dry-run lists the order: the first seed of every cell, then the other seeds cell by
+cell, so that seeds of one cell share their compiled programs); the baseline and the figure records are done
+once. Every file the sweep writes is atomic (tmp + os.replace). An OUT folder that holds a different sweep
+(other settings, the physics `scene.SimConfig` included: a folder written before 2026-12-20 ran in the old
+default) is refused; changing only the grid (algos, preprocess, seeds) in the same folder adds cells and
+reuses the finished ones (summary.csv/.md and the figures then cover the latest command's grid). A live
+sweep holds OUT/.sweep.lock; a second one in the same folder is refused.
 --report-only trains nothing: it rewrites summary.csv, summary.md and the figures from the cells finished in
 OUT (e.g. after a sweep cut before its figures). --merge-from DIR does the same after copying in the cells
 finished in DIR, a copy of the same sweep from another machine, and the cells cut there with their portable
@@ -395,8 +396,11 @@ def make_plan(args: argparse.Namespace, preset_name: str) -> Plan:
                 except ValueError as e:
                     raise SweepError(f"cell {cell_name(algo, prep, seed)}: {e}") from e
                 cells.append(Cell(algo, prep, seed, cfg, (algo, prep, seed) in record))
-    # run first what the figures need, so a cut-short sweep still has them
-    cells.sort(key=lambda c: (c.seed, not c.record))
+    # first seed: the figures' cells, then the rest, so a cut-short sweep has its figures and one seed's
+    # table; later seeds grouped by cell (grid order), so a cell's seeds run one after another and the
+    # second finds the first's compiled programs in the compile cache of the same machine
+    first = grid["seeds"][0]
+    cells.sort(key=lambda c: (c.seed != first, c.seed == first and not c.record))
     return Plan(preset_name, settings, grid, out, tuple(cells), jobs, PRESETS[preset_name].small_scale)
 
 
@@ -833,7 +837,7 @@ def _metrics_env_steps(run_dir: Path) -> int:
 
 def cells_to_run(plan: Plan) -> list[Cell]:
     """The cells still to train or to record, in the order they run: those cut mid-training (with a
-    checkpoint) first, so a partly trained cell is finished before new ones start; then grid order."""
+    checkpoint) first, so a partly trained cell is finished before new ones start; then the plan's order."""
     from op3mjx.train import checkpointed_update
     todo = [c for c in plan.cells if read_cell_summary(Path(c.run_config.out_dir)) is None
             or (c.record and not record_done(plan.out / RECORDS_DIR / f"{c.name}.json"))]
