@@ -29,9 +29,9 @@ Presets (`PRESETS`; --terrain/--timesteps/--num-envs/--seeds/--eval-episodes/--e
 
 Resuming: rerun the same command. A finished cell (its summary.json exists) is skipped and its results read
 back; a cell killed mid-training resumes from its last checkpoint (train.run with resume=True), before any
-new cell starts (--dry-run lists the order: the first seed of every cell, then the other seeds cell by
-cell, so that seeds of one cell share their compiled programs); the baseline and the figure records are done
-once. Every file the sweep writes is atomic (tmp + os.replace). An OUT folder that holds a different sweep
+new cell starts (--dry-run lists the order: the first seed of every cell, then the other seeds by
+preprocessing, algorithm and seed, so that cells that share compiled programs run one after another); the
+baseline and the figure records are done once. Every file the sweep writes is atomic (tmp + os.replace). An OUT folder that holds a different sweep
 (other settings, the physics `scene.SimConfig` included: a folder written before 2026-12-20 ran in the old
 default) is refused; changing only the grid (algos, preprocess, seeds) in the same folder adds cells and
 reuses the finished ones (summary.csv/.md and the figures then cover the latest command's grid). A live
@@ -397,10 +397,17 @@ def make_plan(args: argparse.Namespace, preset_name: str) -> Plan:
                     raise SweepError(f"cell {cell_name(algo, prep, seed)}: {e}") from e
                 cells.append(Cell(algo, prep, seed, cfg, (algo, prep, seed) in record))
     # first seed: the figures' cells, then the rest, so a cut-short sweep has its figures and one seed's
-    # table; later seeds grouped by cell (grid order), so a cell's seeds run one after another and the
-    # second finds the first's compiled programs in the compile cache of the same machine
+    # table; later seeds by preprocessing, then algorithm, then seed, so that on one machine a cell's
+    # second seed finds the first's compiled training program in the compile cache, and every cell after
+    # the first of a preprocessing its evaluation program (the same for every algorithm that has the same
+    # policy network, as all three have by default)
     first = grid["seeds"][0]
-    cells.sort(key=lambda c: (c.seed != first, c.seed == first and not c.record))
+
+    def run_order(c: Cell) -> tuple:  # a stable sort: grid order (algorithm, preprocessing, seed) within a key
+        if c.seed == first:
+            return 0, not c.record, 0
+        return 1, False, grid["preprocess"].index(c.preprocess)
+    cells.sort(key=run_order)
     return Plan(preset_name, settings, grid, out, tuple(cells), jobs, PRESETS[preset_name].small_scale)
 
 

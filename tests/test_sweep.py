@@ -308,17 +308,17 @@ def test_cells_cut_mid_training_run_first(tmp_path, capsys):
             "ppo_raw_s0, ppo_wavelet_s0") in capsys.readouterr().out
 
 
-def test_plan_order_first_seed_then_seeds_cell_by_cell(tmp_path):
-    """The first seed of every cell (the figures' cells first), then each cell's other seeds back to back,
-    so they share a machine's compile cache; a cut cell still goes before all of them."""
+def test_plan_order_first_seed_then_later_seeds_by_preprocessing(tmp_path):
+    """The first seed of every cell (the figures' cells first), then the other seeds by preprocessing,
+    algorithm and seed, so cells sharing compiled programs are neighbours; a cut cell still goes first."""
     out = tmp_path / "sw"
     args = ["--preset", "smoke", "--algos", "ppo,a2c", "--preprocess", "raw,wavelet", "--seeds", "0-2",
             "--out", str(out)]
     plan = sweep.make_plan(sweep.build_parser().parse_args(args), "smoke")
     names = [c.name for c in plan.cells]
     assert names == ["ppo_raw_s0", "ppo_wavelet_s0", "a2c_raw_s0", "a2c_wavelet_s0",
-                     "ppo_raw_s1", "ppo_raw_s2", "ppo_wavelet_s1", "ppo_wavelet_s2",
-                     "a2c_raw_s1", "a2c_raw_s2", "a2c_wavelet_s1", "a2c_wavelet_s2"]
+                     "ppo_raw_s1", "ppo_raw_s2", "a2c_raw_s1", "a2c_raw_s2",
+                     "ppo_wavelet_s1", "ppo_wavelet_s2", "a2c_wavelet_s1", "a2c_wavelet_s2"]
     assert [c.record for c in plan.cells[:4]] == [True, True, False, False]
     (Path(plan.cells[-1].run_config.out_dir) / "checkpoints_portable" / "5").mkdir(parents=True)
     assert [c.name for c in sweep.cells_to_run(plan)] == ["a2c_wavelet_s2"] + names[:-1]
