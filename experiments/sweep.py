@@ -31,11 +31,12 @@ Resuming: rerun the same command. A finished cell (its summary.json exists) is s
 back; a cell killed mid-training resumes from its last checkpoint (train.run with resume=True), before any
 new cell starts (--dry-run lists the order: the first seed of every cell, then the other seeds by
 preprocessing, algorithm and seed, so that cells that share compiled programs run one after another); the
-baseline and the figure records are done once. Every file the sweep writes is atomic (tmp + os.replace). An OUT folder that holds a different sweep
-(other settings, the physics `scene.SimConfig` included: a folder written before 2026-12-20 ran in the old
-default) is refused; changing only the grid (algos, preprocess, seeds) in the same folder adds cells and
-reuses the finished ones (summary.csv/.md and the figures then cover the latest command's grid). A live
-sweep holds OUT/.sweep.lock; a second one in the same folder is refused.
+baseline and the figure records are done once. Every file the sweep writes is atomic (tmp + os.replace). An
+OUT folder that holds a different sweep (other settings, the physics `scene.SimConfig` included: a folder
+written before 2026-12-20 ran in the old default) is refused; changing only the grid (algos, preprocess,
+seeds) in the same folder adds cells and reuses the finished ones (summary.csv/.md and the figures then
+cover the latest command's grid). A live sweep holds OUT/.sweep.lock; a second one in the same folder is
+refused.
 --report-only trains nothing: it rewrites summary.csv, summary.md and the figures from the cells finished in
 OUT (e.g. after a sweep cut before its figures). --merge-from DIR does the same after copying in the cells
 finished in DIR, a copy of the same sweep from another machine, and the cells cut there with their portable
@@ -405,8 +406,8 @@ def make_plan(args: argparse.Namespace, preset_name: str) -> Plan:
 
     def run_order(c: Cell) -> tuple:  # a stable sort: grid order (algorithm, preprocessing, seed) within a key
         if c.seed == first:
-            return 0, not c.record, 0
-        return 1, False, grid["preprocess"].index(c.preprocess)
+            return 0, not c.record
+        return 1, grid["preprocess"].index(c.preprocess)
     cells.sort(key=run_order)
     return Plan(preset_name, settings, grid, out, tuple(cells), jobs, PRESETS[preset_name].small_scale)
 
