@@ -703,7 +703,8 @@ def report_only(plan: Plan, figures: bool, merge_from: Path | None = None) -> in
                     "at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "from": str(merge_from), "copied": copied}]}
                 run_io.write_json(plan.out / CONFIG_FILE, config)
         from op3mjx import provenance
-        here = {"device": provenance.environment_info()["device"],
+        # the grid of this command, as the Rerun line: config.json's is that of the last sweep that trained here
+        here = {"device": provenance.environment_info()["device"], "grid": plan.grid,
                 "command": rerun_command(plan)}
         rows = write_report(plan, {**config, **here}, figures=figures, t0=t0)
     finally:

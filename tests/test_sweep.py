@@ -498,6 +498,8 @@ def test_report_only_rewrites_the_report_and_trains_nothing(killed_and_resumed, 
         (out / name).unlink()
     shutil.rmtree(out / "figures")
     stamps = {c: (out / "cells" / c / "summary.json").stat().st_mtime_ns for c in E2E_CELLS}
+    config = json.loads((out / "config.json").read_text())  # as if the last sweep to train here ran other seeds
+    run_io.write_json(out / "config.json", {**config, "grid": {**config["grid"], "seeds": [1]}})
     config_before = (out / "config.json").read_text()
     assert sweep.main([*E2E_ARGS, "--out", str(out), "--report-only"]) == 0
     log = capsys.readouterr().out
@@ -505,6 +507,7 @@ def test_report_only_rewrites_the_report_and_trains_nothing(killed_and_resumed, 
     assert (out / "summary.csv").read_text() == (src / "summary.csv").read_text()  # the same rows, same order
     md = (out / "summary.md").read_text()
     assert f"--out {out}`" in md and "This summary was written on cpu (cpu)." in md
+    assert ", seeds = 0." in md and "--seeds 0 " in md, md[:800]  # the Settings line's grid is the Rerun line's
     assert _md_table(md, "PPO") == _md_table((src / "summary.md").read_text(), "PPO")
     assert {p.name for p in (out / "figures").glob("*.png")} == {p.name for p in (src / "figures").glob("*.png")}
     assert {c: (out / "cells" / c / "summary.json").stat().st_mtime_ns for c in E2E_CELLS} == stamps
