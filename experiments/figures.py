@@ -248,19 +248,28 @@ def acc_std_figure(out: Path, rows: Sequence[Mapping[str, Any]], baseline: Mappi
         have = [i for i, a in enumerate(algos) if agg.get((a, p), {}).get("acc_std_avg") is not None]
         if have:
             ests = [agg[(algos[i], p)]["acc_std_avg"] for i in have]
-            axes[0].bar(xs[have], [e.mean for e in ests], width, yerr=[e.halfwidth or 0.0 for e in ests], capsize=3,
-                        color=PREP_COLOURS[p], label=paper.METHOD_LABELS[p])
+            axes[0].bar(xs[have], [e.mean for e in ests], width, color=PREP_COLOURS[p], label=paper.METHOD_LABELS[p])
+            with_ci = [(x, e) for x, e in zip(xs[have], ests) if e.halfwidth is not None]  # one seed: no whisker
+            if with_ci:
+                axes[0].errorbar([x for x, _ in with_ci], [e.mean for _, e in with_ci],
+                                 yerr=[e.halfwidth for _, e in with_ci], fmt="none", ecolor="k", capsize=3)
+            for x, e in zip(xs[have], ests):
+                axes[0].text(x, e.mean + (e.halfwidth or 0.0), f"n={e.n}", ha="center", va="bottom", fontsize=7)
         axes[1].bar(xs, [paper.PAPER_TABLES[a][p][3] for a in algos], width, color=PREP_COLOURS[p],
                     label=paper.METHOD_LABELS[p])
+    tops = [e.mean + (e.halfwidth or 0.0) for v in agg.values() if (e := v.get("acc_std_avg")) is not None]
     if baseline is not None and baseline.get("acc_std_avg") is not None:
         axes[0].axhline(baseline["acc_std_avg"], color="k", ls="--", lw=1, label="default gait (untrained)")
-    for ax, title in zip(axes, ("This sweep (mean ± 95% CI over seeds)", "The paper (Tables 3-5)")):
+        tops.append(baseline["acc_std_avg"])
+    for ax, title in zip(axes, ("This sweep (mean ± 95% CI over n seeds; one seed: no whisker)", "The paper (Tables 3-5)")):
         ax.set_xticks(range(len(algos)), [a.upper() for a in algos])
         ax.set_xlim(-0.5, len(algos) - 0.5)
         ax.set_ylabel("Average std of trunk acceleration [m/s²]")
         ax.set_title(title)
         ax.grid(axis="y", alpha=0.3)
-        ax.legend(fontsize=8)
+    axes[0].set_ylim(0.0, 1.4 * max(tops, default=1.0))  # headroom above the bars for the legend
+    axes[0].legend(fontsize=8, ncol=3, loc="upper center")
+    axes[1].legend(fontsize=8)
     axes[1].set_ylim(1.1, 1.42)
     fig.suptitle("Average (x, y, z) std of trunk acceleration over the held evaluation episodes")
     fig.tight_layout()

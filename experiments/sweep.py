@@ -544,16 +544,23 @@ def export_cell_policy(run_dir: Path) -> bool:
     the run's policy_check.npz. A sweep folder can keep these where the params (~1.2 MB, the value network
     included) are left out. Lands by a rename (no half-written folder). False when there is nothing to do:
     already there, or no params (a cell finished before this step existed, or merged without its weights)."""
-    from op3mjx import deploy, export, networks
-    target = run_dir / POLICY_EXPORT_DIR
-    if (target / deploy.POLICY_FILE).is_file() or not (run_dir / networks.PARAMS_FILE).is_file():
+    from op3mjx import export
+    if not policy_export_pending(run_dir):
         return False
+    target = run_dir / POLICY_EXPORT_DIR
     tmp = run_dir / f".{POLICY_EXPORT_DIR}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)  # of a kill midway
     export.export_run(run_dir, tmp, onnx=False)
     shutil.rmtree(target, ignore_errors=True)  # a folder without policy.json: not a valid export
     os.replace(tmp, target)
     return True
+
+
+def policy_export_pending(run_dir: Path) -> bool:
+    """A finished or training cell's params are there but its policy export is not (e.g. the sweep was
+    killed after summary.json, before the export landed)."""
+    from op3mjx import deploy, networks
+    return (run_dir / networks.PARAMS_FILE).is_file() and not (run_dir / POLICY_EXPORT_DIR / deploy.POLICY_FILE).is_file()
 
 
 def read_cell_summary(run_dir: Path) -> dict | None:
@@ -845,11 +852,12 @@ def _metrics_env_steps(run_dir: Path) -> int:
 
 
 def cells_to_run(plan: Plan) -> list[Cell]:
-    """The cells still to train or to record, in the order they run: those cut mid-training (with a
-    checkpoint) first, so a partly trained cell is finished before new ones start; then the plan's order."""
+    """The cells still to train, to record or to export, in the order they run: those cut mid-training (with
+    a checkpoint) first, so a partly trained cell is finished before new ones start; then the plan's order."""
     from op3mjx.train import checkpointed_update
     todo = [c for c in plan.cells if read_cell_summary(Path(c.run_config.out_dir)) is None
-            or (c.record and not record_done(plan.out / RECORDS_DIR / f"{c.name}.json"))]
+            or (c.record and not record_done(plan.out / RECORDS_DIR / f"{c.name}.json"))
+            or policy_export_pending(Path(c.run_config.out_dir))]
     return sorted(todo, key=lambda c: checkpointed_update(Path(c.run_config.out_dir)) == 0)
 
 

@@ -32,3 +32,25 @@ def test_acc_figure_titles_name_what_is_missing(tmp_path, monkeypatch):
     assert wavelet[2].startswith("After training: PPO + Wavelet (seed 0)\nfell, return -5.0")
     std = np.std(before["acc"].reshape(-1, 3), axis=0)
     assert f"std x/y/z = {std[0]:.2f} / {std[1]:.2f} / {std[2]:.2f}" in raw[1]
+
+
+def test_acc_std_figure_draws_a_whisker_only_where_there_is_a_ci(tmp_path, monkeypatch):
+    whiskers: list[np.ndarray] = []
+    labels: list[str] = []
+
+    def keep_whiskers(fig, path):
+        ax = fig.axes[0]
+        whiskers.extend(np.asarray(seg) for coll in ax.collections for seg in coll.get_segments())
+        labels.extend(t.get_text() for t in ax.texts)
+        figures.plt.close(fig)
+        return path
+
+    monkeypatch.setattr(figures, "_save", keep_whiskers)
+    rows = [{"algo": "ppo", "preprocess": "raw", "seed": s, "acc_std_avg": v} for s, v in enumerate((2.0, 2.4, 2.2))]
+    rows.append({"algo": "ppo", "preprocess": "wavelet", "seed": 0, "acc_std_avg": 3.0})
+    figures.acc_std_figure(tmp_path, rows, None)
+    assert len(whiskers) == 1  # raw's three seeds; wavelet's one seed has no CI and so no whisker
+    ci = figures.tables.Estimate.of([2.0, 2.4, 2.2]).halfwidth
+    (lo, hi) = sorted(whiskers[0][:, 1])
+    assert np.isclose(lo, 2.2 - ci) and np.isclose(hi, 2.2 + ci)
+    assert sorted(labels) == ["n=1", "n=3"]

@@ -27,7 +27,7 @@ import pytest
 
 from experiments import paper_results as paper
 from experiments import sweep, tables
-from op3mjx import deploy, run_io, train
+from op3mjx import deploy, networks, run_io, train
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -300,12 +300,26 @@ def test_cells_cut_mid_training_run_first(tmp_path, capsys):
     (cells["a2c_raw_s0"] / "checkpoints" / "2").mkdir(parents=True)
     cells["ppo_raw_s0"].mkdir(parents=True)
     (cells["ppo_raw_s0"] / "summary.json").write_text(json.dumps({"eval": {}}))  # trained, records not yet: still to do
+    for name in ("a2c_raw_s0", "a2c_wavelet_s0"):  # a cut cell's params (of an earlier session) change nothing
+        (cells[name] / networks.PARAMS_FILE).write_bytes(b"")
     assert train.checkpointed_update(cells["a2c_wavelet_s0"]) == 3
     assert [c.name for c in sweep.cells_to_run(plan)] == ["a2c_raw_s0", "a2c_wavelet_s0", "ppo_raw_s0",
                                                         "ppo_wavelet_s0"]
     assert sweep.main([*args, "--dry-run"]) == 0
     assert ("to run, in this order: a2c_raw_s0 (cut at update 2), a2c_wavelet_s0 (cut at update 3), "
             "ppo_raw_s0, ppo_wavelet_s0") in capsys.readouterr().out
+    # finished, not a record cell, killed before its policy export landed: still to do, for the export alone
+    a2c = cells["a2c_raw_s0"]
+    shutil.rmtree(a2c / "checkpoints")
+    (a2c / "summary.json").write_text(json.dumps({"eval": {}}))
+    assert [c.name for c in sweep.cells_to_run(plan)] == ["a2c_wavelet_s0", "ppo_raw_s0", "ppo_wavelet_s0",
+                                                        "a2c_raw_s0"]
+    (a2c / sweep.POLICY_EXPORT_DIR).mkdir()
+    (a2c / sweep.POLICY_EXPORT_DIR / deploy.POLICY_FILE).write_text("{}")
+    assert "a2c_raw_s0" not in [c.name for c in sweep.cells_to_run(plan)]
+    (a2c / sweep.POLICY_EXPORT_DIR / deploy.POLICY_FILE).unlink()
+    (a2c / networks.PARAMS_FILE).unlink()  # merged without its weights: nothing to export from
+    assert "a2c_raw_s0" not in [c.name for c in sweep.cells_to_run(plan)]
 
 
 def test_plan_order_first_seed_then_later_seeds_by_preprocessing(tmp_path):
