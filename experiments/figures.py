@@ -261,7 +261,8 @@ def acc_std_figure(out: Path, rows: Sequence[Mapping[str, Any]], baseline: Mappi
     if baseline is not None and baseline.get("acc_std_avg") is not None:
         axes[0].axhline(baseline["acc_std_avg"], color="k", ls="--", lw=1, label="default gait (untrained)")
         tops.append(baseline["acc_std_avg"])
-    for ax, title in zip(axes, ("This sweep (mean ± 95% CI over n seeds; one seed: no whisker)", "The paper (Tables 3-5)")):
+    titles = ("This sweep (mean ± 95% CI over n seeds; one seed: no whisker)", "The paper (Tables 3-5)")
+    for ax, title in zip(axes, titles):
         ax.set_xticks(range(len(algos)), [a.upper() for a in algos])
         ax.set_xlim(-0.5, len(algos) - 0.5)
         ax.set_ylabel("Average std of trunk acceleration [m/s²]")

@@ -557,10 +557,11 @@ def export_cell_policy(run_dir: Path) -> bool:
 
 
 def policy_export_pending(run_dir: Path) -> bool:
-    """A finished or training cell's params are there but its policy export is not (e.g. the sweep was
-    killed after summary.json, before the export landed)."""
+    """The cell's trained params are there but its policy export is not (e.g. the sweep was killed after
+    summary.json, before the export landed)."""
     from op3mjx import deploy, networks
-    return (run_dir / networks.PARAMS_FILE).is_file() and not (run_dir / POLICY_EXPORT_DIR / deploy.POLICY_FILE).is_file()
+    exported = (run_dir / POLICY_EXPORT_DIR / deploy.POLICY_FILE).is_file()
+    return (run_dir / networks.PARAMS_FILE).is_file() and not exported
 
 
 def read_cell_summary(run_dir: Path) -> dict | None:
