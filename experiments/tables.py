@@ -365,10 +365,15 @@ def build_markdown(rows: Sequence[Mapping[str, Any]], meta: Mapping[str, Any] | 
               "Tested on the Average column (Welch 95% CI of each difference; see `experiments/tables.py`). "
               "reproduced: every comparison significant in the claimed direction; not reproduced: one "
               "significant the other way; inconclusive: neither (e.g. one seed per cell: no CI).", ""]
-    min_n = min((v["n"] for v in agg.values()), default=0)
-    if min_n < 2:
+    seeds_per_cell = [v["n"] for v in agg.values()]
+    if max(seeds_per_cell, default=0) < 2:
         lines += ["With fewer than 2 seeds in a cell there is no confidence interval, so every claim is "
                   "inconclusive; the evidence column still shows the point-estimate differences.", ""]
+    elif min(seeds_per_cell) < 2:
+        lines += ["Cells with fewer than 2 seeds have no confidence interval: a comparison that involves one is "
+                  "unresolved (the evidence column shows its point-estimate difference), so a claim that needs "
+                  "one is at best inconclusive, or not reproduced where another comparison is significant the "
+                  "other way.", ""]
     claim_rows = [[c["claim"], c["paper_words"], c["tested_as"], f"**{c['verdict']}**", c["evidence"],
                    theirs[c["key"]]["verdict"]] for c in ours]
     lines += _table(("Claim", "Paper", "Tested as", "Verdict (this sweep)", "Evidence (Average, m/s^2)",

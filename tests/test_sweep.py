@@ -194,6 +194,24 @@ def test_claims_contradicted_or_unresolved():
     assert v["fuzzy_raises_ppo"] == "reproduced"
 
 
+def test_claims_note_on_cells_without_a_ci():
+    """One seed everywhere: every claim inconclusive; some cells with one seed: a claim can still fail."""
+    meta = {"preset": "paper", "settings": {}, "grid": {}}
+    one_seed = tables.build_markdown(_grid_rows(offsets=(0.0,)), meta)
+    assert "so every claim is inconclusive" in one_seed
+    # PPO + fuzzy A (3 seeds) clearly below PPO + wavelet (3 seeds); A2C + fuzzy B down to one seed
+    rows = [r for r in _grid_rows(overrides={("ppo", "fuzzy_a"): -0.2})
+            if not (r["algo"] == "a2c" and r["preprocess"] == "fuzzy_b" and r["seed"] > 0)]
+    mixed = tables.build_markdown(rows, meta)
+    assert "so every claim is inconclusive" not in mixed
+    assert "Cells with fewer than 2 seeds have no confidence interval" in mixed
+    claims = _md_table(mixed, "Claims")
+    verdicts = {k: v[2] for k, v in claims.items() if k != "Claim"}
+    assert verdicts["PPO + wavelet is the lowest of all"] == "**not reproduced**", verdicts
+    full = tables.build_markdown(_grid_rows(), meta)
+    assert "Cells with fewer than 2 seeds" not in full and "so every claim is inconclusive" not in full
+
+
 # ------------------------------------------------------------------------------------- bad input ---
 
 def test_unknown_names_are_clear_errors_before_any_work(tmp_path, capsys):
