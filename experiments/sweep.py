@@ -45,7 +45,7 @@ of 8192 envs is ~0.9 GB), so that the next run here (or on a third machine given
 
 Outputs in OUT (default results/sweep_<preset>/):
   config.json     settings, grid, the command line, preset, versions (jax, mujoco, brax, ...), device
-  summary.csv     one row per cell and seed (+ the default_gait baseline row), each with the device it ran on
+  summary.csv     one row per cell and seed (+ the default_gait baseline row), each with the device(s) it ran on
   summary.md      Tables 3-5 in the paper's format with our extra columns, the paper's numbers side by
                   side, and each of the paper's claims marked reproduced / not reproduced / inconclusive
   figures/*.png   reward curves, acceleration records before/after training, gait parameters, success
@@ -575,6 +575,23 @@ def read_cell_summary(run_dir: Path) -> dict | None:
     return s if isinstance(s, dict) and isinstance(s.get("eval"), dict) else None
 
 
+def cell_devices(run_dir: Path, summary: dict) -> str | None:
+    """The cards a cell was trained on, in order and " + "-joined (a cell resumed on another machine ran on
+    two), from its config.json's sessions; the summary's (the last session's, which evaluated it) where
+    the sessions do not say."""
+    last = (summary.get("device") or {}).get("kind")
+    try:
+        sessions = json.loads((Path(run_dir) / CONFIG_FILE).read_text(encoding="utf-8")).get("sessions", [])
+        kinds = [(sess.get("device") or {}).get("kind") for sess in sessions]
+    except (OSError, ValueError, AttributeError):
+        kinds = []
+    cards: list[str] = []
+    for kind in [*kinds, last]:
+        if kind and kind not in cards:
+            cards.append(kind)
+    return " + ".join(cards) or None
+
+
 def cell_row(cell: Cell, out: Path) -> dict | None:
     s = read_cell_summary(Path(cell.run_config.out_dir))
     if s is None:
@@ -587,7 +604,8 @@ def cell_row(cell: Cell, out: Path) -> dict | None:
             "env_steps": s.get("env_steps"),
             "env_steps_per_s": s.get("env_steps_per_s"), "eval_episodes": s.get("eval_episodes"),
             "eval_seed": s.get("eval_seed"), "terrain": s.get("terrain"),
-            "run_dir": os.path.relpath(cell.run_config.out_dir, out), "device": (s.get("device") or {}).get("kind")}
+            "run_dir": os.path.relpath(cell.run_config.out_dir, out),
+            "device": cell_devices(Path(cell.run_config.out_dir), s)}
 
 
 def baseline_row(out: Path, settings: dict) -> dict | None:

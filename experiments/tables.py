@@ -307,8 +307,8 @@ TABLE_HEADER = ("Method", "Acc (x)", "Acc (y)", "Acc (z)", "Average", *(h for _,
 
 
 def devices_line(rows: Sequence[Mapping[str, Any]], written_on: Mapping[str, Any] | None) -> str:
-    """Which device each row was trained and evaluated on (a sweep resumed on other machines mixes them),
-    and the one this summary was written on."""
+    """Which device each row was trained and evaluated on (a sweep resumed on other machines mixes them; a
+    cell resumed on another card names both, " + "-joined), and the one this summary was written on."""
     by_device: dict[str, list[str]] = {}
     for r in rows:
         label = "the baseline" if is_baseline(r) else f"{r['algo']}/{r['preprocess']} s{r['seed']}"

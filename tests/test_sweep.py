@@ -230,6 +230,21 @@ def test_unknown_names_are_clear_errors_before_any_work(tmp_path, capsys):
 
 # ------------------------------------------------------------------------------------- devices ---
 
+def test_a_cell_resumed_on_another_card_names_both(tmp_path):
+    h200, h100 = {"platform": "gpu", "kind": "NVIDIA H200"}, {"platform": "gpu", "kind": "NVIDIA H100 80GB HBM3"}
+    summary = {"device": h100}  # written by the last session, which evaluated it
+    (tmp_path / "config.json").write_text(json.dumps({"sessions": [{"device": h200}, {"device": h100}]}))
+    assert sweep.cell_devices(tmp_path, summary) == "NVIDIA H200 + NVIDIA H100 80GB HBM3"
+    (tmp_path / "config.json").write_text(json.dumps({"sessions": [{"device": h100}, {"device": h100}]}))
+    assert sweep.cell_devices(tmp_path, summary) == "NVIDIA H100 80GB HBM3"
+    (tmp_path / "config.json").write_text(json.dumps({"sessions": [{"started_at": "t"}]}))  # sessions without it
+    assert sweep.cell_devices(tmp_path, summary) == "NVIDIA H100 80GB HBM3"
+    (tmp_path / "config.json").write_text("{half")  # corrupt: the summary's device
+    assert sweep.cell_devices(tmp_path, summary) == "NVIDIA H100 80GB HBM3"
+    (tmp_path / "config.json").unlink()
+    assert sweep.cell_devices(tmp_path, {}) is None
+
+
 def test_cells_run_one_per_gpu_on_a_host_of_several():
     assert sweep.device_slots("cpu", 0, None, 2, None) == (2, (), None)  # CPU: the preset's processes
     assert sweep.device_slots("cpu", 0, 3, 2, "0,1") == (3, (), None)
