@@ -581,7 +581,7 @@ def cell_devices(run_dir: Path, summary: dict) -> str | None:
     the sessions do not say."""
     last = (summary.get("device") or {}).get("kind")
     try:
-        sessions = json.loads((Path(run_dir) / CONFIG_FILE).read_text(encoding="utf-8")).get("sessions", [])
+        sessions = run_io.read_json(Path(run_dir) / CONFIG_FILE).get("sessions", [])  # the cell's, as train writes it
         kinds = [(sess.get("device") or {}).get("kind") for sess in sessions]
     except (OSError, ValueError, AttributeError):
         kinds = []
