@@ -585,11 +585,7 @@ def cell_devices(run_dir: Path, summary: dict) -> str | None:
         kinds = [(sess.get("device") or {}).get("kind") for sess in sessions]
     except (OSError, ValueError, AttributeError):
         kinds = []
-    cards: list[str] = []
-    for kind in [*kinds, last]:
-        if kind and kind not in cards:
-            cards.append(kind)
-    return " + ".join(cards) or None
+    return " + ".join(kind for kind in dict.fromkeys([*kinds, last]) if kind) or None
 
 
 def cell_row(cell: Cell, out: Path) -> dict | None:
