@@ -234,12 +234,13 @@ def _among_best(target: tuple[str, str], est) -> dict:
     k = math.ceil(len(grid) / 4)
     others = [c for c in grid if c != target]
     results = {c: compare(est[c], est[target]) for c in others}
-    lower = [c for c, (o, _) in results.items() if o == "lower"]
-    not_higher = [c for c, (o, _) in results.items() if o != "higher"]
+    by_outcome = {o: [c for c, (out, _) in results.items() if out == o] for o in ("lower", "unresolved", "higher")}
+    lower, not_higher = by_outcome["lower"], by_outcome["lower"] + by_outcome["unresolved"]
     rank = 1 + sum(est[c].mean < est[target].mean for c in others)
-    evidence = (f"rank {rank} of {len(grid)} by mean; significantly lower: "
-                f"{', '.join(_label(c) for c in lower) or 'none'}; not significantly higher: "
-                f"{', '.join(_label(c) for c in not_higher) or 'none'} (best quarter = top {k})")
+    groups = "; ".join(f"{name}: {', '.join(_label(c) for c in by_outcome[o]) or 'none'}" for o, name in
+                       (("lower", "significantly lower"), ("unresolved", "unresolved"),
+                        ("higher", "significantly higher")))
+    evidence = f"rank {rank} of {len(grid)} by mean; {groups} (best quarter = top {k})"
     if len(not_higher) <= k - 1:
         verdict = "reproduced"
     elif len(lower) >= k:

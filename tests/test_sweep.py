@@ -194,6 +194,18 @@ def test_claims_contradicted_or_unresolved():
     assert v["fuzzy_raises_ppo"] == "reproduced"
 
 
+def test_among_best_evidence_names_each_other_cell_once():
+    """The rank claim's evidence splits the 11 other cells into lower / unresolved / higher, each once."""
+    agg = tables.aggregate(_grid_rows(overrides={("trpo", "fuzzy_b"): +0.07}))
+    claim = {c["key"]: c for c in tables.claim_verdicts({k: v["acc_std_avg"] for k, v in agg.items()})}
+    evidence = claim["trpo_fuzzy_b_among_best"]["evidence"].split(" (best quarter")[0]
+    groups = dict(part.split(": ", 1) for part in evidence.split("; ")[1:])
+    assert list(groups) == ["significantly lower", "unresolved", "significantly higher"]
+    named = [c for g in groups.values() if g != "none" for c in g.split(", ")]
+    assert len(named) == len(set(named)) == 11 and "TRPO + Fuzzy (type B)" not in named
+    assert len(groups["significantly lower"].split(", ")) >= 3  # why it is "not reproduced"
+
+
 def test_claims_note_on_cells_without_a_ci():
     """One seed everywhere: every claim inconclusive; some cells with one seed: a claim can still fail."""
     meta = {"preset": "paper", "settings": {}, "grid": {}}
