@@ -71,6 +71,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--randomize", nargs="*", default=None, metavar="FIELD=VALUE",
                    help="each episode in its own randomised robot (the subject's training ranges or "
                         "op3mjx.randomize's defaults; FIELD=VALUE changes one, e.g. kp_scale=0.9,1.1)")
+    p.add_argument("--courses", action="store_true",
+                   help="also the held-out course suite (op3mjx.course.heldout_suite: moved edges, other depths, "
+                        "other heights, flat, paper_x4), success per family")
+    p.add_argument("--course-seed", type=int, default=0, help="seed of the held-out suite's random courses")
     p.add_argument("--note", default="", help="a line written at the top of report.md")
     p.add_argument("--jax-cache", default=os.path.join("~", ".cache", "op3mjx", "jax_cache"),
                    help="persistent XLA compilation cache ('' to disable)")
@@ -84,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.jax_cache:
         jax.config.update("jax_compilation_cache_dir", os.path.expanduser(args.jax_cache))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    from op3mjx import evaluate, robustness, scenarios
+    from op3mjx import course, evaluate, robustness, scenarios
     try:
         names = _split(args.scenarios) or list(scenarios.SCENARIOS)
         for name in names:
@@ -99,7 +103,8 @@ def main(argv: list[str] | None = None) -> int:
                                 heldout=args.heldout, scales=scales, backend=args.backend,
                                 log=lambda m: print(f"[robustness] {m}", file=sys.stderr, flush=True),
                                 on_row=lambda partial: robustness.write(partial, out, args.note),
-                                previous=previous, randomization=randomization)
+                                previous=previous, randomization=randomization,
+                                courses=course.heldout_suite(seed=args.course_seed) if args.courses else None)
     except (ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

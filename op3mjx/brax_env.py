@@ -90,7 +90,11 @@ def training_env(environment):
        `env.unwrapped` and calls ITS reset/step, which would skip this wrapper; so this wrapper is its own
        `unwrapped` and forwards `sys` to the env. The info rng is not restored at an episode start, so
        per-step random draws (ball launches, IMU noise) differ between an env's episodes.
+    5. Per-episode courses: with `EnvConfig.course` the env's `lifelong_info` (the course, the curriculum level)
+       is not restored; instead a new course is drawn from the info rng at every episode's first step, at the
+       env's current curriculum level, so every episode of every env walks its own course.
     """
+    import jax
     import jax.numpy as jnp
     from brax.envs.base import Wrapper
 
@@ -117,8 +121,13 @@ def training_env(environment):
             steps = info.get("steps")
             if steps is not None:
                 new_episode = steps == 0
+                lifelong = set(getattr(self.env, "lifelong_info", ()))
                 info.update({k: jnp.where(new_episode, v, info[k]) for k, v in info[FIRST_INFO_KEY].items()
-                             if k != "rng"})
+                             if k != "rng" and k not in lifelong})
+                if "course_edges" in lifelong:  # a new course for every episode (see 5.)
+                    info["rng"], key = jax.random.split(info["rng"])
+                    drawn = self.env.draw_course(info, key)
+                    info.update({k: jnp.where(new_episode, drawn[k], info[k]) for k in ("course_edges", "course_heights")})
             state = state.replace(pipeline_state=state.pipeline_state.unpack(), info=info)
             out = self.env.step(state, action)
             metrics = {**state.metrics, **out.metrics}  # keep metrics added by outer wrappers (see 3.)

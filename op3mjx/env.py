@@ -44,7 +44,7 @@ from brax.envs.base import Env, State
 from mujoco import mjx
 from mujoco.mjx._src import support as mjx_support  # contact_force_dim: no public MJX equivalent
 
-from op3mjx import cpu_linalg, gait, preprocess, scenarios, scene
+from op3mjx import course, cpu_linalg, gait, preprocess, scenarios, scene
 from op3mjx.randomize import RandomizationConfig
 
 cpu_linalg.use_chunked_lapack_on_cpu()  # before any MJX program compiles: jaxlib 0.10's batched LAPACK can hang
@@ -98,10 +98,15 @@ class EnvConfig:
     sim: scene.SimConfig = scene.SimConfig()
     scenario: str | scenarios.ScenarioConfig = scenarios.DEFAULT_SCENARIO  # a name in scenarios.SCENARIOS
     randomization: RandomizationConfig | None = None  # IMU noise/bias here; model fields via op3mjx.train
+    course: course.CourseConfig | None = None  # a new course every episode (op3mjx.course); None: `terrain`
 
     def __post_init__(self):
         scene.get_terrain(self.terrain)
-        scenarios.get_scenario(self.scenario)
+        scenario = scenarios.get_scenario(self.scenario)
+        if self.course is not None and (scenario.terrain is not None or scenario.vibration is not None
+                                        or not scene.get_terrain(self.terrain).platform_heights):
+            raise ValueError("course randomisation needs a staircase terrain (its width, margin and friction) and a "
+                             f"scenario without its own terrain or vibration, got {self.terrain!r} / {scenario.name!r}")
         if self.preprocess not in preprocess.PREPROCESSINGS:
             raise ValueError(f"unknown preprocessing {self.preprocess!r}; valid: {', '.join(preprocess.PREPROCESSINGS)}")
         if (self.episode_steps < 1 or self.obs_clip <= 0 or not 0 < self.fall_height < self.walking_height
@@ -140,6 +145,8 @@ class OP3Env(Env):
         self.config = config
         self.scenario = scenarios.get_scenario(config.scenario)
         self.terrain = scene.get_terrain(self.scenario.terrain or config.terrain)
+        if config.course is not None:
+            self.terrain = config.course.template(self.terrain)
         self.mj_model = scene.build_model(self.terrain, config.sim, self.scenario.vibration, self.scenario.impacts)
         self.sys = mjx.put_model(self.mj_model)
         self.preprocessor = preprocess.make_preprocessor(config.preprocess, **dict(config.preprocess_params))
@@ -156,6 +163,7 @@ class OP3Env(Env):
         self._acc_adr = int(self.mj_model.sensor(ACC_SENSOR).adr[0])
         m = self.mj_model
         self._platforms = np.array([m.geom(f"platform{i + 2}").id for i in range(len(self.terrain.heights))], np.int32)
+        self._slot_half_height = np.asarray(self.mj_model.geom_size[self._platforms, 2], np.float32)
         self._shaker = {a: (int(m.jnt_qposadr[m.joint(f"shaker_{a}").id]), int(m.jnt_dofadr[m.joint(f"shaker_{a}").id]))
                         for a in (self.scenario.vibration.axes if self.scenario.vibration else ())}
         self._imu = config.randomization is not None and (config.randomization.imu_noise_std > 0
@@ -193,17 +201,58 @@ class OP3Env(Env):
                            self._default + a * (self._default - self._lower))
         return gait.replace_policy_params(self.default_gait, values)
 
-    def ground_height(self, x: jax.Array, qpos: jax.Array | None = None) -> jax.Array:
-        """Terrain height (m) under the point at course position x (m), from the model's platform geoms
-        (so randomised heights count) and, on the vibrating platform, its displacement in `qpos`."""
+    def ground_height(self, x: jax.Array, qpos: jax.Array | None = None, sys: mjx.Model | None = None) -> jax.Array:
+        """Terrain height (m) under the point at course position x (m), from the platform geoms of `sys` (default
+        the env's model; so randomised heights and drawn courses count) and, on the vibrating platform, its
+        displacement in `qpos`."""
         if "x" in self._shaker and qpos is not None:
             x = x - qpos[self._shaker["x"][0]]
-        pos, size = self.sys.geom_pos[self._platforms], self.sys.geom_size[self._platforms]
-        inside = (x >= pos[:, 0] - size[:, 0]) & (x < pos[:, 0] + size[:, 0])
-        ground = jnp.sum(jnp.where(inside, pos[:, 2] + size[:, 2], 0.0))
+        edges, tops = self._platform_profile(self.sys if sys is None else sys)
+        ground = scene.height_at(edges, tops, x, jnp)
         if "z" in self._shaker and qpos is not None:
             ground = ground + qpos[self._shaker["z"][0]]
         return ground
+
+    def _platform_profile(self, sys: mjx.Model) -> tuple[jax.Array, jax.Array]:
+        """(edges (n + 1,), tops (n,)) in m of the model's back-to-back platform boxes."""
+        pos, size = sys.geom_pos[self._platforms], sys.geom_size[self._platforms]
+        edges = jnp.concatenate([pos[:, 0] - size[:, 0], pos[-1:, 0] + size[-1:, 0]])
+        return edges, pos[:, 2] + size[:, 2]
+
+    def finish_x(self, sys: mjx.Model | None = None) -> jax.Array:
+        """x (m) of the finish line: the terrain's margin after the last platform of `sys` (flat: the terrain's)."""
+        if not len(self._platforms):
+            return jnp.float32(self.terrain.finish_x)
+        return self._platform_profile(self.sys if sys is None else sys)[0][-1] + self.terrain.finish_margin
+
+    def course_model(self, sys: mjx.Model, edges: jax.Array, heights: jax.Array) -> mjx.Model:
+        """`sys` with its platforms moved and resized to the course (edges (slots + 1,), heights (slots,), m). A
+        randomised platform height scale of `sys` (`op3mjx.randomize`) multiplies the course's heights."""
+        p = self._platforms
+        heights = heights * sys.geom_size[p, 2] / self._slot_half_height
+        half = jnp.maximum(heights, scene.MIN_PLATFORM) / 2
+        size = sys.geom_size.at[p, 0].set((edges[1:] - edges[:-1]) / 2).at[p, 2].set(half)
+        pos = sys.geom_pos.at[p, 0].set((edges[1:] + edges[:-1]) / 2).at[p, 2].set(heights - half)
+        return sys.replace(geom_pos=pos, geom_size=size)
+
+    def _episode_model(self, info: dict) -> mjx.Model:
+        """The model this episode runs in: the env's, with the episode's course when courses are drawn."""
+        if self.config.course is None:
+            return self.sys
+        return self.course_model(self.sys, info["course_edges"], info["course_heights"])
+
+    def draw_course(self, info: dict, key: jax.Array) -> dict:
+        """info with a new course (`op3mjx.course.draw`) at the env's curriculum level."""
+        edges, heights = course.draw(key, self.config.course, info.get("course_level"))
+        return {**info, "course_edges": edges, "course_heights": heights}
+
+    @property
+    def lifelong_info(self) -> tuple[str, ...]:
+        """info keys an auto-reset must not restore from the env's first reset: drawn per episode or kept
+        across episodes (`op3mjx.brax_env.training_env`)."""
+        if self.config.course is None:
+            return ()
+        return ("course_edges", "course_heights") + (("course_level",) if self.config.course.levels else ())
 
     def _prescribe_platform(self, d: mjx.Data, freq: jax.Array, phase: jax.Array) -> mjx.Data:
         """d with the vibrating platform's position and velocity at d.time (scenarios.vibration_state)."""
@@ -212,10 +261,10 @@ class OP3Env(Env):
         vadr = np.array([v for _, v in self._shaker.values()])
         return d.replace(qpos=d.qpos.at[qadr].set(pos), qvel=d.qvel.at[vadr].set(vel))
 
-    def _ball_force(self, d: mjx.Data) -> jax.Array:
+    def _ball_force(self, sys: mjx.Model, d: mjx.Data) -> jax.Array:
         """Total normal contact force (N) of the balls on the robot's body geoms."""
         contact = d._impl.contact
-        force, idx = mjx_support.contact_force_dim(self.sys, d, 3)
+        force, idx = mjx_support.contact_force_dim(sys, d, 3)
         g1, g2 = contact.geom[idx, 0], contact.geom[idx, 1]  # MJX may swap a pair's geoms
         hit = ((jnp.isin(g1, self._ball_geoms) & jnp.isin(g2, self._body_geoms))
                | (jnp.isin(g2, self._ball_geoms) & jnp.isin(g1, self._body_geoms)))
@@ -249,14 +298,14 @@ class OP3Env(Env):
         ball_qvel = jnp.concatenate([vel, jnp.zeros(3)])
         return data, info, (go, sub, ball_qpos, ball_qvel, ball)
 
-    def _simulate(self, data: mjx.Data, ctrl: jax.Array, vibration: tuple | None = None,
+    def _simulate(self, sys: mjx.Model, data: mjx.Data, ctrl: jax.Array, vibration: tuple | None = None,
                   launch: tuple | None = None) -> tuple[mjx.Data, jax.Array, jax.Array]:
-        """Steps MJX once per row of ctrl (128, 20); returns the final data, the (128, 3) acc window and
-        the balls' impulse on the robot (N s; 0 without balls).
+        """Steps MJX model `sys` once per row of ctrl (128, 20); returns the final data, the (128, 3) acc window
+        and the balls' impulse on the robot (N s; 0 without balls).
 
         vibration: (freq, phase) of the platform signal; launch: `_plan_launch`'s launch tuple."""
         if vibration is None and launch is None:
-            data, window = step_and_sample(self.sys, data, ctrl, self._acc_adr)
+            data, window = step_and_sample(sys, data, ctrl, self._acc_adr)
             return data, window, jnp.zeros(())
 
         def disturbed_step(d, xs):
@@ -269,8 +318,8 @@ class OP3Env(Env):
                 qpos = jax.lax.dynamic_update_slice(d.qpos, ball_qpos, (self._ball_qpos + 7 * ball,))
                 qvel = jax.lax.dynamic_update_slice(d.qvel, ball_qvel, (self._ball_dof + 6 * ball,))
                 d = d.replace(qpos=jnp.where(now, qpos, d.qpos), qvel=jnp.where(now, qvel, d.qvel))
-            d = mjx.step(self.sys, d.replace(ctrl=c))
-            force = self._ball_force(d) if launch is not None else jnp.zeros(())
+            d = mjx.step(sys, d.replace(ctrl=c))
+            force = self._ball_force(sys, d) if launch is not None else jnp.zeros(())
             return d, (d.sensordata[self._acc_adr:self._acc_adr + 3], force)
 
         data, (window, force) = jax.lax.scan(disturbed_step, data, (ctrl, jnp.arange(len(ctrl))))
@@ -303,6 +352,11 @@ class OP3Env(Env):
         settle = WINDOW // 2
         times = jnp.maximum(jnp.arange(WINDOW) - settle, 0) * self.dt
         extra, vibration = {}, None
+        if self.config.course is not None:
+            rng, k_course, k_level = jax.random.split(rng, 3)
+            levels = self.config.course.levels
+            level = {"course_level": jax.random.randint(k_level, (), 0, levels)} if levels else {}
+            extra.update(self.draw_course(level, k_course))
         if self.scenario.vibration is not None or self._imu:
             rng, k_vib, k_bias, k_noise = jax.random.split(rng, 4)
         if self.scenario.vibration is not None:
@@ -314,7 +368,8 @@ class OP3Env(Env):
         if self._imu:
             extra["imu_bias"] = self.config.randomization.imu_bias_std * jax.random.normal(k_bias, (3,))
         # no mjx.forward first: mjx.step starts with one (a separate forward doubled the reset's compile time)
-        data, window, _ = self._simulate(data, gait.joint_targets(in_place, times), vibration)
+        data, window, _ = self._simulate(self._episode_model(extra), data, gait.joint_targets(in_place, times),
+                                         vibration)
         phase = jnp.float32(gait.phase_marks(self.default_gait).p1)
         action = jnp.zeros(self.action_size)
         metrics = {name: jnp.zeros(()) for name in self.metric_names}
@@ -341,15 +396,16 @@ class OP3Env(Env):
         last_x = jnp.where(done_steps < 0.5, state.pipeline_state.qpos[0], state.info["last_x"])
         times = jnp.mod(phase0 + jnp.arange(WINDOW) * self.dt, period)
         info, data = dict(state.info), state.pipeline_state
+        sys = self._episode_model(info)
         vibration, launch = None, None
-        if self.scenario.impacts is not None or self._imu:
+        if self.scenario.impacts is not None or self._imu or (cfg.course is not None and cfg.course.levels):
             info["rng"], k_launch, k_noise = jax.random.split(info["rng"], 3)
         if self.scenario.vibration is not None:
             vibration = (info["vib_freq"], info["vib_phase"])
         if self.scenario.impacts is not None:
             data, balls, launch = self._plan_launch(data, info, k_launch)
             info.update(balls)
-        data, window, impulse = self._simulate(data, gait.joint_targets(params, times), vibration, launch)
+        data, window, impulse = self._simulate(sys, data, gait.joint_targets(params, times), vibration, launch)
 
         nonfinite = ~(jnp.isfinite(data.qpos).all() & jnp.isfinite(data.qvel).all() & jnp.isfinite(window).all())
         data = jax.tree.map(lambda new, old: jnp.where(nonfinite, old, new), data, state.pipeline_state)
@@ -358,9 +414,10 @@ class OP3Env(Env):
         x, y, z = data.qpos[0], data.qpos[1], data.qpos[2]
         qx, qy = data.qpos[4], data.qpos[5]
         cos_tilt = 1.0 - 2.0 * (qx * qx + qy * qy)
-        height = z - self.ground_height(x, data.qpos)
+        height = z - self.ground_height(x, data.qpos, sys)
+        finish_x = self.finish_x(sys)
         fell = (height < cfg.fall_height) | (cos_tilt < jnp.cos(jnp.deg2rad(cfg.fall_tilt_deg)))
-        success = (x >= self.terrain.finish_x) & ~fell & ~nonfinite
+        success = (x >= finish_x) & ~fell & ~nonfinite
         gait_step = done_steps.astype(jnp.int32) + 1
         timeout = (gait_step >= cfg.episode_steps) & ~success & ~fell & ~nonfinite
         failed = fell | timeout | nonfinite
@@ -373,7 +430,7 @@ class OP3Env(Env):
             "lateral": -rew.lateral * jnp.abs(y),
             "descent": -rew.descent * jnp.maximum(cfg.walking_height - height, 0.0),
             "acc_std": -(rew.acc_std + rew.acc_std_per_m * jnp.maximum(progress, 0.0)) * jnp.mean(acc_std),
-            "fall_remaining": -rew.fall_remaining * jnp.maximum(self.terrain.finish_x - x, 0.0) * failed,
+            "fall_remaining": -rew.fall_remaining * jnp.maximum(finish_x - x, 0.0) * failed,
             "success_bonus": rew.success * success,
         }
         reward = sum(terms.values())
@@ -394,6 +451,11 @@ class OP3Env(Env):
         clipped = jnp.clip(jnp.nan_to_num(action), -1.0, 1.0)
         info = {**info, "phase": phase, "gait_step": gait_step, "gait": gait.policy_params(params), "last_x": x,
                 "acc_window": window}
+        if cfg.course is not None and cfg.course.levels:  # the curriculum moves at the episode's end
+            fell_early = failed & (x - info["start_x"] < 0.5 * (finish_x - info["start_x"]))
+            level = course.next_level(info["course_level"], success, fell_early, cfg.course.levels,
+                                      jax.random.fold_in(k_launch, 1))
+            info["course_level"] = jnp.where(done > 0, level, info["course_level"])
         obs = self._observe(self._sensed(window, info, k_noise) if self._imu else window, clipped, phase, gait_step)
         return state.replace(pipeline_state=data, obs=obs, reward=jnp.where(jnp.isfinite(reward), reward, 0.0),
                              done=done, metrics=metrics, info=info)

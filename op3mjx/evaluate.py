@@ -93,8 +93,9 @@ def env_config_for(policy: deploy.Policy, terrain: str | scene.TerrainConfig | N
 
 def nominal(config: EnvConfig) -> EnvConfig:
     """`config` without training-time domain randomisation (the stored IMU noise/bias): evaluation is of
-    the nominal robot and sensor, the same on both backends (native MuJoCo adds no IMU noise)."""
-    return dataclasses.replace(config, randomization=None)
+    the nominal robot and sensor, the same on both backends (native MuJoCo adds no IMU noise), on the one
+    terrain evaluated (no per-episode course draws)."""
+    return dataclasses.replace(config, randomization=None, course=None)
 
 
 def check_matches_env(policy: deploy.Policy, config: EnvConfig) -> None:
@@ -173,11 +174,6 @@ def _gait_params(values: dict[str, float]) -> gait.GaitParams:
     return gait.GaitParams(**{n: np.float32(values[n]) for n in gait.GAIT_PARAM_NAMES})
 
 
-def _ground_height(terrain: scene.TerrainConfig, x: float) -> float:
-    edges = terrain.platform_edges
-    return float(sum(h for i, h in enumerate(terrain.heights) if edges[i] <= x < edges[i + 1]))
-
-
 @dataclasses.dataclass
 class _Episode:
     ret: float = 0.0
@@ -251,7 +247,7 @@ def run_episode(policy: deploy.Policy, model: mujoco.MjModel, config: EnvConfig,
             window = np.zeros_like(window)
         x, y, z = (float(v) for v in data.qpos[:3])
         qx, qy = float(data.qpos[4]), float(data.qpos[5])
-        height = z - _ground_height(terrain, x)
+        height = z - float(terrain.height_at(x))
         fell = height < config.fall_height or (1.0 - 2.0 * (qx * qx + qy * qy)) < math.cos(
             math.radians(config.fall_tilt_deg))
         success = x >= terrain.finish_x and not fell and not nonfinite

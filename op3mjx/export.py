@@ -44,6 +44,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from op3mjx import deploy, gait, preprocess, run_io, scenarios, scene
+from op3mjx.course import CourseConfig
 from op3mjx import provenance as provenance_lib
 from op3mjx.env import WINDOW, EnvConfig, RewardConfig, observation_size
 from op3mjx.randomize import RandomizationConfig
@@ -83,6 +84,8 @@ def env_config_from_dict(data: Mapping[str, Any]) -> EnvConfig:
     if isinstance(data.get("randomization"), Mapping):
         data["randomization"] = RandomizationConfig(**{k: tuple(v) if isinstance(v, list) else v
                                                        for k, v in data["randomization"].items()})
+    if isinstance(data.get("course"), Mapping):
+        data["course"] = CourseConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data["course"].items()})
     params = data.get("preprocess_params", ())
     if isinstance(params, Mapping):
         params = params.items()

@@ -186,14 +186,15 @@ def run(subject: Subject, scenario_names: Sequence[str], episodes: int = 128, se
         steps: int | None = None, heldout: int = HELDOUT_PERMUTATIONS, scales: Sequence[float] = HELDOUT_SCALES,
         backend: str = "mjx", log: Callable[[str], None] = print,
         on_row: Callable[[dict], None] | None = None, previous: dict | None = None,
-        randomization: Any = None) -> dict:
+        randomization: Any = None, courses: dict[str, Sequence[scene.TerrainConfig]] | None = None) -> dict:
     """Evaluates `subject` and its default gait on each scenario and the held-out terrains; returns the report.
 
     `on_row(report)`, if given, gets the report so far (``complete`` False) after every finished case, so a
     caller can save it before a long run ends (or is cut off). `previous`: an earlier report of the same
     settings (`resumable_rows`); its cases are kept, not evaluated again, so a long report can be finished
     over several (possibly different) machines; each row names the device it ran on. `randomization`: an
-    `op3mjx.randomize.RandomizationConfig`, every case in randomised robots (module docstring)."""
+    `op3mjx.randomize.RandomizationConfig`, every case in randomised robots (module docstring). `courses`:
+    {family: [TerrainConfig]}, e.g. `op3mjx.course.heldout_suite()`, each course a case of kind "course"."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
     if episodes < 1 or (steps is not None and steps < 1):
@@ -202,7 +203,9 @@ def run(subject: Subject, scenario_names: Sequence[str], episodes: int = 128, se
     base = dataclasses.replace(subject.env_config, randomization=randomization)
     training_terrain = scene.get_terrain(base.terrain)
     terrains = heldout_terrains(training_terrain, heldout, scales)
-    wanted = [sc.name for sc in chosen] + [t.name for t in terrains]
+    course_cases = [(family, t) for family, ts in (courses or {}).items() for t in ts]
+    wanted = ([sc.name for sc in chosen] + [t.name for t in terrains]
+              + [course_case_name(family, t) for family, t in course_cases])
     import jax
     device = jax.devices()[0]
     device_name = (device.platform if device.device_kind == device.platform
@@ -267,7 +270,58 @@ def run(subject: Subject, scenario_names: Sequence[str], episodes: int = 128, se
                          "policy": pol, "default": dft, "acc_std_diff": diff, "device": device_name})
             log(f"{t.name}: policy success {pol['success_rate']:.2f}; default success {dft['success_rate']:.2f}")
         log(f"held-out terrains: {time.time() - t0:.0f} s")
+        finished_case()
+    todo = [(f, t) for f, t in course_cases if course_case_name(f, t) not in done]
+    for staircase in (True, False):  # the staircases share one MJX program; a flat floor has no platforms
+        group = [(f, t) for f, t in todo if bool(t.platform_heights) == staircase]
+        if not group:
+            continue
+        t0 = time.time()
+        config = dataclasses.replace(base, scenario=scenarios.DEFAULT_SCENARIO,
+                                     terrain=group[0][1] if backend == "mjx" else base.terrain)
+        if backend == "mjx":
+            from mujoco import mjx
+            systems = [mjx.put_model(scene.build_model(t, config.sim)) for _, t in group]
+            results = _mjx_case(subject, config, episodes, seed, steps, systems)
+        else:
+            results = [_mujoco_case(subject, dataclasses.replace(config, terrain=t), episodes, seed, steps)
+                       for _, t in group]
+        for (family, t), (pol, dft, diff) in zip(group, results):
+            rows.append({"case": course_case_name(family, t), "kind": "course", "family": family, "terrain": t.name,
+                         "description": course_description(t), "policy": pol, "default": dft, "acc_std_diff": diff,
+                         "device": device_name})
+            log(f"{family}/{t.name}: policy success {pol['success_rate']:.2f}; default {dft['success_rate']:.2f}")
+        log(f"held-out courses ({len(group)}): {time.time() - t0:.0f} s")
+        finished_case()
     return report(True)
+
+
+def course_case_name(family: str, terrain: scene.TerrainConfig) -> str:
+    """The report's case name of a held-out course: 'family/terrain'."""
+    return f"{family}/{terrain.name}"
+
+
+def course_description(t: scene.TerrainConfig) -> str:
+    """'edge 0.263 m; depths 0.25, ...; heights 2.0, ... cm'."""
+    if not t.platform_heights:
+        return f"flat floor, finish at {t.finish_x:.3f} m"
+    return (f"first edge {t.gap:.4f} m; depths {', '.join(f'{d:.4f}' for d in t.depths)} m; heights "
+            f"{', '.join(f'{h * 100:.2f}' for h in t.heights)} cm")
+
+
+def family_summary(report: dict) -> list[dict]:
+    """Per course family: cases, episodes, policy and default success (pooled over the family's courses) and the
+    policy's worst course."""
+    out = []
+    families = dict.fromkeys(r["family"] for r in report["rows"] if r["kind"] == "course" and "policy" in r)
+    for family in families:
+        rows = [r for r in report["rows"] if r.get("family") == family and "policy" in r]
+        worst = min(rows, key=lambda r: r["policy"]["success_rate"])
+        out.append({"family": family, "courses": len(rows), "episodes": len(rows) * report["episodes"],
+                    "policy_success": float(np.mean([r["policy"]["success_rate"] for r in rows])),
+                    "default_success": float(np.mean([r["default"]["success_rate"] for r in rows])),
+                    "policy_worst_success": worst["policy"]["success_rate"], "policy_worst_case": worst["case"]})
+    return out
 
 
 # ----- writing -----
@@ -331,7 +385,16 @@ def markdown(report: dict, note: str = "") -> str:
                   f"draws for policy and default gait): {ranges}.", ""]
     header = ("| case | policy success | policy no-fall | policy dist (m) | policy acc std x/y/z | default success "
               "| default no-fall | default dist (m) | default acc std x/y/z | Δ acc std | verdict |")
-    for kind, title in (("scenario", "Scenarios"), ("heldout", "Held-out terrains (unseen in training)")):
+    families = family_summary(report)
+    if families:
+        lines += ["## Held-out course families", "",
+                  "| family | courses | episodes | policy success | worst course (policy) | default success |",
+                  "|---|---|---|---|---|---|"]
+        lines += [f"| {f['family']} | {f['courses']} | {f['episodes']} | {f['policy_success']:.3f} | "
+                  f"{f['policy_worst_success']:.3f} (`{f['policy_worst_case']}`) | {f['default_success']:.3f} |"
+                  for f in families] + [""]
+    for kind, title in (("scenario", "Scenarios"), ("heldout", "Held-out terrains (unseen in training)"),
+                        ("course", "Held-out courses (off the training lattice, `op3mjx.course`)")):
         rows = [r for r in report["rows"] if r["kind"] == kind]
         if not rows:
             continue
@@ -364,7 +427,8 @@ def plot(report: dict, out_dir: Path) -> list[str]:
     import matplotlib.pyplot as plt
     names = []
     for kind, title, fname in (("scenario", "Scenarios", "scenarios.png"),
-                               ("heldout", "Held-out terrains", "heldout.png")):
+                               ("heldout", "Held-out terrains", "heldout.png"),
+                               ("course", "Held-out courses", "courses.png")):
         rows = [r for r in report["rows"] if r["kind"] == kind and "policy" in r]
         if not rows:
             continue

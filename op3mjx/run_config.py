@@ -88,6 +88,7 @@ class RunConfig:
     train_eval_envs: int = 0
     eval_seed: int = EVAL_SEED
     randomize: bool = False  # per-env domain randomisation (op3mjx.randomize), default ranges
+    course: bool = False  # a new course every episode (op3mjx.course), default ranges; implies a staircase terrain
     time_budget_s: float | None = None  # stop training after this wall-clock (s, compile included); not ppo_brax
     init_from: str | None = None  # warm start from this finished run dir's params; not ppo_brax
     init_std: float | None = None  # the starting exploration std (pre-tanh); not ppo_brax
@@ -115,9 +116,11 @@ def preprocessor_class(name: str) -> type:
 
 
 def resolve_env(cfg: RunConfig) -> env_lib.EnvConfig:
+    from op3mjx.course import CourseConfig
     from op3mjx.randomize import RandomizationConfig
     base = env_lib.EnvConfig(terrain=cfg.terrain, preprocess=cfg.preprocess, episode_steps=cfg.episode_steps,
-                             randomization=RandomizationConfig() if cfg.randomize else None)
+                             randomization=RandomizationConfig() if cfg.randomize else None,
+                             course=CourseConfig() if cfg.course else None)
     pre_params = {}
     plain = []
     pre_cls = preprocessor_class(cfg.preprocess)
@@ -206,6 +209,8 @@ def validate(config: RunConfig) -> Plan:
         raise RunConfigError(f"resume must be a bool, got {cfg.resume!r}")
     if not isinstance(cfg.randomize, bool):
         raise RunConfigError(f"randomize must be a bool, got {cfg.randomize!r}")
+    if not isinstance(cfg.course, bool):
+        raise RunConfigError(f"course must be a bool, got {cfg.course!r}")
     budget = cfg.time_budget_s
     if budget is not None and (isinstance(budget, bool) or not isinstance(budget, numbers.Real)
                                or not math.isfinite(budget) or budget <= 0):
@@ -325,6 +330,8 @@ def to_argv(config: RunConfig) -> list[str]:
             argv += ["--set", f"{prefix}{k}={_cli_value(v)}"]
     if c.randomize:
         argv.append("--randomize")
+    if c.course:
+        argv.append("--course")
     if c.time_budget_s is not None:
         argv += ["--time-budget", repr(float(c.time_budget_s))]
     if c.init_from is not None:

@@ -42,6 +42,7 @@ BODY_GEOMS = ("trunk_collision", "head_collision", "l_knee_collision", "r_knee_c
 PAPER_COLOURS = ((0.20, 0.65, 0.25, 1.0), (0.80, 0.20, 0.20, 1.0),
                  (0.20, 0.35, 0.85, 1.0), (0.55, 0.25, 0.70, 1.0))
 PAPER_HEIGHTS = (0.005, 0.0035, 0.0025, 0.0045)  # m, levels 2-5 (0.5, 0.35, 0.25, 0.45 cm)
+MIN_PLATFORM = 1e-4  # m: a platform box's least thickness; its top is at its height (0 = level with the floor)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,7 +53,8 @@ class TerrainConfig:
     platform_heights: tuple[float, ...] = PAPER_HEIGHTS
     height_scale: float = 1.0
     gap: float = 0.25            # robot start (torso x = 0) to the first platform's near edge
-    platform_depth: float = 0.25  # along x, each platform
+    platform_depth: float = 0.25  # along x, each platform (unless platform_depths gives them one by one)
+    platform_depths: tuple[float, ...] = ()  # along x, platform by platform (one per height); () = platform_depth
     platform_width: float = 1.0   # along y
     finish_margin: float = 0.10   # last platform's far edge to the finish line
     colours: tuple[tuple[float, float, float, float], ...] = PAPER_COLOURS
@@ -62,8 +64,12 @@ class TerrainConfig:
         if self.height_scale < 0 or any(h < 0 for h in self.platform_heights):
             raise ValueError(f"terrain {self.name!r}: heights and height_scale must be >= 0")
         for field in ("gap", "platform_depth", "platform_width", "finish_margin", "friction"):
-            if getattr(self, field) <= 0:
+            if not getattr(self, field) > 0:
                 raise ValueError(f"terrain {self.name!r}: {field} must be > 0, got {getattr(self, field)}")
+        if self.platform_depths and (len(self.platform_depths) != len(self.platform_heights)
+                                     or not all(d > 0 for d in self.platform_depths)):
+            raise ValueError(f"terrain {self.name!r}: platform_depths needs one depth > 0 per platform, "
+                             f"got {self.platform_depths} for {len(self.platform_heights)} platforms")
         if self.platform_heights and len(self.colours) < len(self.platform_heights):
             raise ValueError(f"terrain {self.name!r}: need a colour for each of the "
                              f"{len(self.platform_heights)} platforms")
@@ -74,16 +80,35 @@ class TerrainConfig:
         return tuple(h * self.height_scale for h in self.platform_heights)
 
     @property
+    def depths(self) -> tuple[float, ...]:
+        """Each platform's depth along x (m)."""
+        return tuple(self.platform_depths) or (self.platform_depth,) * len(self.platform_heights)
+
+    @property
     def platform_edges(self) -> tuple[float, ...]:
         """x of each platform's near edge, then the last one's far edge (m)."""
-        n = len(self.platform_heights)
-        return tuple(self.gap + i * self.platform_depth for i in range(n + 1))
+        return tuple(float(e) for e in self.gap + np.concatenate([[0.0], np.cumsum(self.depths)]))
 
     @property
     def finish_x(self) -> float:
-        """x of the finish line (m); for the flat floor, the same distance as the paper course."""
-        n = max(len(self.platform_heights), 4)
-        return self.gap + n * self.platform_depth + self.finish_margin
+        """x of the finish line (m): `finish_margin` after the last platform; for the flat floor, the
+        same distance as the paper course."""
+        if not self.platform_heights:
+            return self.gap + 4 * self.platform_depth + self.finish_margin
+        return self.platform_edges[-1] + self.finish_margin
+
+    def height_at(self, x, xp=np):
+        """Ground height (m) at course position x (m, any shape), with array namespace xp (numpy or jax.numpy)."""
+        return height_at(xp.asarray(self.platform_edges), xp.asarray(self.heights), x, xp)
+
+
+def height_at(edges, heights, x, xp=np):
+    """Ground height (m) at course positions x (m, any shape) over platforms with near/far edges
+    `edges` (..., n + 1) and top heights `heights` (..., n), floor 0 elsewhere; xp: numpy or jax.numpy.
+    The one definition of the ground under the robot, for the MJX env, native MuJoCo and the walk demo."""
+    x = xp.asarray(x)[..., None]
+    inside = (x >= edges[..., :-1]) & (x < edges[..., 1:])
+    return xp.sum(xp.where(inside, heights, 0.0), axis=-1)
 
 
 TERRAIN_PRESETS: dict[str, TerrainConfig] = {
@@ -259,9 +284,9 @@ def build_spec(terrain: str | TerrainConfig = "flat", sim: SimConfig = SimConfig
     edges = terrain.platform_edges
     for i, height in enumerate(terrain.heights):
         name = f"platform{i + 2}"
-        half = [terrain.platform_depth / 2, terrain.platform_width / 2, max(height, 1e-4) / 2]
+        half = [(edges[i + 1] - edges[i]) / 2, terrain.platform_width / 2, max(height, MIN_PLATFORM) / 2]
         ground.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, size=half,
-                        pos=[(edges[i] + edges[i + 1]) / 2, 0, half[2]], rgba=list(terrain.colours[i]))
+                        pos=[(edges[i] + edges[i + 1]) / 2, 0, height - half[2]], rgba=list(terrain.colours[i]))
         terrain_geoms.append(name)
     world.add_geom(name="finish_line", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.01, terrain.platform_width / 2, 0.0005],
                    pos=[terrain.finish_x, 0, 0.0005], rgba=[1, 1, 1, 1], group=2)

@@ -589,6 +589,9 @@ def build_parser() -> argparse.ArgumentParser:
                             f"in the order {', '.join(gait.POLICY_PARAM_NAMES)}; e.g. a gait found by search)")
     p.add_argument("--randomize", action="store_true",
                    help="per-env domain randomisation (op3mjx.randomize; ranges: --set env.randomization.<field>)")
+    p.add_argument("--course", action="store_true",
+                   help="a new staircase every episode (op3mjx.course: first edge, depths, heights, platform count; "
+                        "ranges and curriculum: --set env.course.<field>); --terrain gives width, margin, friction")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--list-keys", action="store_true", help="list every --set key of --algo and exit")
     return p
@@ -613,6 +616,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
                      episode_steps=args.episode_steps, eval_episodes=args.eval_episodes,
                      checkpoint_every=args.checkpoint_every, num_evals=args.num_evals,
                      train_eval_envs=args.train_eval_envs, eval_seed=args.eval_seed, randomize=args.randomize,
+                     course=args.course,
                      time_budget_s=args.time_budget, init_from=args.init_from, init_std=args.init_std,
                      freeze_normalizer=args.freeze_normalizer,
                      init_action=(0.0,) * len(gait.POLICY_PARAM_NAMES) if args.start_at_default_gait

@@ -71,13 +71,6 @@ def yaw_deg(quat: np.ndarray) -> np.ndarray:
     return np.degrees(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
 
 
-def ground_height(terrain: scene.TerrainConfig, x: np.ndarray) -> np.ndarray:
-    """Terrain height (m) under points at x along the course."""
-    heights = np.zeros_like(x)
-    edges = terrain.platform_edges
-    for i, h in enumerate(terrain.heights):
-        heights = np.where((x >= edges[i]) & (x < edges[i + 1]), h, heights)
-    return heights
 
 
 def walk(terrain: str | scene.TerrainConfig = "flat", seconds: float = 10.0, step_length: float = 0.03,
@@ -117,7 +110,7 @@ def walk(terrain: str | scene.TerrainConfig = "flat", seconds: float = 10.0, ste
 
     pos, quat = trajectory[:, :3], trajectory[:, 3:7]
     tilts = tilt_deg(quat)
-    above_ground = pos[:, 2] - ground_height(terrain, pos[:, 0])
+    above_ground = pos[:, 2] - terrain.height_at(pos[:, 0])
     fallen = (above_ground < FALL_HEIGHT) | (tilts > FALL_TILT_DEG) | ~np.isfinite(pos).all(axis=1)
     crossed = pos[:, 0] >= terrain.finish_x
     first_cross = int(np.argmax(crossed)) if crossed.any() else None
