@@ -273,7 +273,7 @@ def test_cells_run_one_per_gpu_on_a_host_of_several():
 
 
 def test_on_several_gpus_the_sweep_process_keeps_to_one_without_preallocating(tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr(sweep, "probe_backend", lambda: ("gpu", 2))  # what a host of two GPUs answers
+    monkeypatch.setattr(sweep.cli, "probe_backend", lambda: ("gpu", 2))  # what a host of two GPUs answers
     for key in ("CUDA_VISIBLE_DEVICES", "XLA_PYTHON_CLIENT_PREALLOCATE"):  # undone after the test
         monkeypatch.setenv(key, "")
         monkeypatch.delenv(key)
