@@ -1,7 +1,7 @@
 """Test-suite settings: fast XLA compiles on CPU and a compilation cache shared by all tests.
 
 MJX programs take tens of seconds to compile on 2 CPU cores; the suite trades some run time for
-compile time (`experiments.sweep.CPU_COMPILE_FLAGS`: LLVM optimisation level 0, XLA's older CPU fusion
+compile time (`op3mjx.jax_setup.CPU_COMPILE_FLAGS`: LLVM optimisation level 0, XLA's older CPU fusion
 emitters) and reuses identical programs across tests through JAX's persistent cache. Both are set before
 jax is first imported.
 """
@@ -11,10 +11,10 @@ import tempfile
 
 import pytest
 
-from experiments.sweep import configure_jax_environment  # imports no jax
+from op3mjx import jax_setup  # imports no jax
 
 _CACHE = os.environ.get("OP3MJX_TEST_JAX_CACHE", os.path.join(tempfile.gettempdir(), "op3mjx_test_jax_cache"))
-configure_jax_environment(_CACHE)  # the sweep's CPU compile flags, also for the subprocesses tests start
+jax_setup.configure(_CACHE)  # the sweep's CPU compile flags, also for the subprocesses tests start
 
 import jax  # noqa: E402
 

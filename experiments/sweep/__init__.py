@@ -54,17 +54,19 @@ Exit codes: 0 done; 2 bad input or an OUT conflict (message on stderr); 1 a cell
 
 The package, one stage a module: `presets` (sizes, file names, small helpers), `plan` (settings, cells and
 the OUT folder), `runner` (the baseline, each cell, the worker processes), `report` (summary.csv/.md, the
-figures, --report-only and --merge-from) and `cli` (the command line, the jax environment, which machine).
+figures, --report-only and --merge-from) and `cli` (the command line, which machine). The XLA flags and
+compile cache it sets: `op3mjx.jax_setup`.
 """
 
-from experiments.sweep.cli import (CPU_COMPILE_FLAGS, build_parser, configure_jax_environment, device_slots, main,
-                                   probe_backend)
+from experiments.sweep.cli import build_parser, device_slots, main, probe_backend
 from experiments.sweep.plan import (LOCK_FILE, Cell, Plan, acquire_lock, check_out_dir, make_plan,
                                     read_cell_summary, resolve_settings)
 from experiments.sweep.presets import FORMAT, POLICY_EXPORT_DIR, PRESETS, VALID_ALGOS, Preset, SweepError, parse_seeds
 from experiments.sweep.report import cell_devices, merge_cells, report_only, write_summaries
 from experiments.sweep.runner import (WORKER_GPU_MEM_FRACTION, cells_to_run, claim_gpu, release_gpu, run_baseline,
                                       run_cell, worker_gpu_env)
+from op3mjx.jax_setup import CPU_COMPILE_FLAGS
+from op3mjx.jax_setup import configure as configure_jax_environment
 
 __all__ = ["CPU_COMPILE_FLAGS", "FORMAT", "LOCK_FILE", "POLICY_EXPORT_DIR", "PRESETS", "VALID_ALGOS",
            "WORKER_GPU_MEM_FRACTION", "Cell", "Plan", "Preset", "SweepError", "acquire_lock", "build_parser",

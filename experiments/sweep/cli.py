@@ -1,5 +1,5 @@
-"""`python -m experiments.sweep`: the command line, the jax environment it sets up, which machine it runs
-on (CPU, one GPU, or one cell per GPU of a host of several), and the order of the stages: plan, then
+"""`python -m experiments.sweep`: the command line (its XLA flags and compile cache: `op3mjx.jax_setup`), which
+machine it runs on (CPU, one GPU, or one cell per GPU of a host of several), and the order of the stages: plan, then
 --dry-run / --report-only / --merge-from, or train every unfinished cell and write the report.
 """
 
@@ -7,8 +7,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib.metadata
-import importlib.util
 import os
 import subprocess
 import sys
@@ -21,46 +19,8 @@ from experiments.sweep.plan import Plan, acquire_lock, make_plan, resolve_settin
 from experiments.sweep.presets import PRESETS, VALID_ALGOS, SweepError, log_line
 from experiments.sweep.report import report_only, write_report
 from experiments.sweep.runner import cells_to_run, execute, worker_gpu_env
-from op3mjx import run_io, train
+from op3mjx import jax_setup, run_io, train
 from op3mjx.run_config import validate
-
-
-def _gpu_plugin_installed() -> bool:
-    """Whether a jax GPU plugin is installed (decided without importing jax)."""
-    for dist in importlib.metadata.distributions():
-        name = (dist.metadata.get("Name") or "").lower().replace("_", "-")
-        if name.startswith(("jax-cuda", "jax-rocm", "jaxlib-cuda")) or name in ("jax-tpu", "libtpu"):
-            return True
-    return any(importlib.util.find_spec(m) is not None for m in ("jax_cuda12_plugin", "jax_cuda13_plugin"))
-
-
-# XLA flags for CPU-only runs, which are compile bound at small sizes: LLVM optimisation level 0 and XLA's
-# older CPU fusion emitters. Together they halve an MJX env-step compile (paper terrain, 4 envs, 2 cores:
-# 30 s -> 16 s, bit-identical results); level 0 runs slower (a gait step of 4 envs 1.6 s instead of 0.35 s).
-CPU_COMPILE_FLAGS = (("--xla_backend_optimization_level", "0"), ("--xla_cpu_use_fusion_emitters", "false"))
-
-
-def configure_jax_environment(cache_dir: str | None) -> dict:
-    """Sets, before jax is imported, the XLA flags and compile cache that every cell process inherits.
-
-    Without a GPU: CPU_COMPILE_FLAGS, each unless XLA_FLAGS already sets it. Always (unless cache_dir is
-    'none'): JAX's persistent compilation cache, so a rerun or a resumed cell does not compile again, and
-    cells with the same env share identical programs (the env reset)."""
-    cpu_only = os.environ.get("JAX_PLATFORMS", "").strip().lower() == "cpu" or not _gpu_plugin_installed()
-    for flag, value in CPU_COMPILE_FLAGS if cpu_only else ():
-        if flag not in os.environ.get("XLA_FLAGS", ""):
-            os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flag}={value}".strip()
-    if cache_dir and cache_dir.lower() != "none":
-        os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.abspath(os.path.expanduser(cache_dir)))
-        os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1.0")
-    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):  # jax, imported already, read the variables at its import
-        if not jax.config.values.get("jax_compilation_cache_dir"):
-            jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
-    if os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"):
-        jax.config.update("jax_persistent_cache_min_compile_time_secs",
-                          float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
-    return {"XLA_FLAGS": os.environ.get("XLA_FLAGS", ""),
-            "JAX_COMPILATION_CACHE_DIR": os.environ.get("JAX_COMPILATION_CACHE_DIR")}
 
 
 def probe_backend() -> tuple[str, int] | None:
@@ -72,7 +32,7 @@ def probe_backend() -> tuple[str, int] | None:
     plugin or if the child fails."""
     if os.environ.get("JAX_PLATFORMS", "").strip().lower() == "cpu":
         return "cpu", 0
-    if not _gpu_plugin_installed():
+    if not jax_setup.gpu_plugin_installed():
         return None
     code = "import jax; print('backend', jax.default_backend(), jax.local_device_count())"
     try:
@@ -166,7 +126,7 @@ def _banner(plan: Plan) -> str:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
-    env_vars = configure_jax_environment(args.jax_cache)
+    env_vars = jax_setup.configure(args.jax_cache)  # before jax's backend starts, which reads XLA_FLAGS
     try:
         preset = args.preset
         resolve_settings(args, preset or "cpu")  # bad names fail here, before jax is even initialised
