@@ -44,10 +44,8 @@ from typing import Any, Mapping
 import jax
 import jax.numpy as jnp
 
-from op3mjx import gait
-
-PARK_HEIGHT = 5.0    # m, parked balls' z
-PARK_X = -20.0       # m, parked balls' x (ball i at y = 2 i)
+from op3mjx import gait, scene
+from op3mjx.scene import park_position  # noqa: F401 - where a ball waits: the scene's geometry, kept here by name
 
 
 def _check(ok: bool, what: str) -> None:
@@ -124,7 +122,6 @@ class ScenarioConfig:
     def __post_init__(self):
         _check(bool(self.name), "a scenario needs a name")
         if self.terrain is not None:
-            from op3mjx import scene
             scene.get_terrain(self.terrain)
         if self.turn_angle_deg is not None:
             lo, hi = (math.degrees(v) for v in gait.GAIT_PARAM_LIMITS["angle_move"])
@@ -203,11 +200,6 @@ def vibration_state(config: VibrationConfig, freq: jax.Array, phase: jax.Array,
 
 
 # ----- ball launches -----
-def park_position(index: int) -> tuple[float, float, float]:
-    """Where ball `index` waits (m): high up and far behind the course."""
-    return (PARK_X, 2.0 * index, PARK_HEIGHT)
-
-
 def aim_ball(target: jax.Array, direction: jax.Array, speed: jax.Array, distance: float,
              gravity: float = 9.81) -> tuple[jax.Array, jax.Array]:
     """Launch position (3,) m and velocity (3,) m/s of a ball that starts `distance` m from `target`

@@ -14,7 +14,8 @@ joints `shaker_x`/`shaker_y`/`shaker_z` (no damping, friction loss or armature: 
 their position and velocity) and the floor plane drops 0.2 m out of the way, visual only; with an
 `ImpactConfig`, free-joint spheres `ball<i>` paired with the trunk, head and knees and the terrain.
 Their joints come after the robot's in qpos/qvel (the robot's free joint stays at qpos[0:7]), and the
-`stand` keyframe is extended with the platform at rest and the balls parked.
+`stand` keyframe is extended with the platform at rest and the balls parked (`park_position`). This module
+reads those configs through the `Shaker` and `Balls` protocols; it does not import `op3mjx.scenarios`.
 """
 
 from __future__ import annotations
@@ -22,13 +23,10 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 from collections.abc import Mapping
-from typing import TYPE_CHECKING, ClassVar
+from typing import ClassVar, Protocol
 
 import mujoco
 import numpy as np
-
-if TYPE_CHECKING:  # scenarios imports this module
-    from op3mjx import scenarios
 
 ASSET_DIR = Path(__file__).resolve().parent.parent / "assets"
 ROBOT_XML = ASSET_DIR / "op3.xml"
@@ -190,7 +188,39 @@ def _zero_joint(joint) -> None:
     joint.damping, joint.armature, joint.frictionloss = [0.0, 0.0, 0.0], 0.0, 0.0
 
 
-def _add_shaker(spec: mujoco.MjSpec, vibration: scenarios.VibrationConfig) -> mujoco.MjsBody:
+class Shaker(Protocol):
+    """What the scene needs of a vibrating floor (`op3mjx.scenarios.VibrationConfig`)."""
+
+    @property
+    def mass(self) -> float: ...  # kg
+
+    @property
+    def axes(self) -> tuple[str, ...]: ...  # driven axes, in joint order: ("z",) or ("x", "y", "z")
+
+
+class Balls(Protocol):
+    """What the scene needs of the thrown balls (`op3mjx.scenarios.ImpactConfig`)."""
+
+    @property
+    def count(self) -> int: ...
+
+    @property
+    def mass(self) -> float: ...  # kg, each
+
+    @property
+    def radius(self) -> float: ...  # m
+
+
+PARK_HEIGHT = 5.0    # m, parked balls' z
+PARK_X = -20.0       # m, parked balls' x (ball i at y = 2 i)
+
+
+def park_position(index: int) -> tuple[float, float, float]:
+    """Where ball `index` waits (m): high up and far behind the course."""
+    return (PARK_X, 2.0 * index, PARK_HEIGHT)
+
+
+def _add_shaker(spec: mujoco.MjSpec, vibration: Shaker) -> mujoco.MjsBody:
     """The vibrating platform body with its slide joints (see module docstring)."""
     body = spec.worldbody.add_body(name=SHAKER_BODY, gravcomp=1.0, mass=vibration.mass,
                                    inertia=[vibration.mass * 10.0] * 3, ipos=[0, 0, 0], explicitinertial=True)
@@ -204,13 +234,12 @@ def _add_shaker(spec: mujoco.MjSpec, vibration: scenarios.VibrationConfig) -> mu
     return body
 
 
-def _add_balls(spec: mujoco.MjSpec, impacts: scenarios.ImpactConfig) -> list[str]:
-    from op3mjx import scenarios
+def _add_balls(spec: mujoco.MjSpec, impacts: Balls) -> list[str]:
     names = []
     inertia = 0.4 * impacts.mass * impacts.radius ** 2
     for i in range(impacts.count):
         name = f"ball{i}"
-        body = spec.worldbody.add_body(name=name, pos=list(scenarios.park_position(i)), mass=impacts.mass,
+        body = spec.worldbody.add_body(name=name, pos=list(park_position(i)), mass=impacts.mass,
                                        inertia=[inertia] * 3, ipos=[0, 0, 0], explicitinertial=True)
         _zero_joint(body.add_freejoint(name=f"{name}_free"))
         body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[impacts.radius, 0, 0],
@@ -219,19 +248,16 @@ def _add_balls(spec: mujoco.MjSpec, impacts: scenarios.ImpactConfig) -> list[str
     return names
 
 
-def _extend_keyframes(spec: mujoco.MjSpec, robot_nq: int, impacts: scenarios.ImpactConfig | None,
-                      shaker_dofs: int) -> None:
-    from op3mjx import scenarios
+def _extend_keyframes(spec: mujoco.MjSpec, robot_nq: int, impacts: Balls | None, shaker_dofs: int) -> None:
     extra = [0.0] * shaker_dofs
     for i in range(impacts.count if impacts else 0):
-        extra += list(scenarios.park_position(i)) + [1.0, 0.0, 0.0, 0.0]
+        extra += list(park_position(i)) + [1.0, 0.0, 0.0, 0.0]
     for key in spec.keys:
         key.qpos = list(np.asarray(key.qpos)[:robot_nq]) + extra
 
 
 def build_spec(terrain: str | TerrainConfig = "flat", sim: SimConfig = SimConfig(),
-               vibration: scenarios.VibrationConfig | None = None,
-               impacts: scenarios.ImpactConfig | None = None) -> mujoco.MjSpec:
+               vibration: Shaker | None = None, impacts: Balls | None = None) -> mujoco.MjSpec:
     """MjSpec of the OP3 in the given terrain (a preset name or a TerrainConfig), optionally on the
     vibrating platform and with balls (module docstring)."""
     terrain = get_terrain(terrain)
@@ -284,7 +310,6 @@ def build_spec(terrain: str | TerrainConfig = "flat", sim: SimConfig = SimConfig
 
 
 def build_model(terrain: str | TerrainConfig = "flat", sim: SimConfig = SimConfig(),
-                vibration: scenarios.VibrationConfig | None = None,
-                impacts: scenarios.ImpactConfig | None = None) -> mujoco.MjModel:
+                vibration: Shaker | None = None, impacts: Balls | None = None) -> mujoco.MjModel:
     """Compiled MjModel of the OP3 in the given terrain (and scenario additions, see build_spec)."""
     return build_spec(terrain, sim, vibration, impacts).compile()
