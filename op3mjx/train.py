@@ -49,7 +49,8 @@ Run directory (`out_dir`)::
     summary.json       written last, only when the run completed: timings, throughput, final eval
 
 Every JSON/CSV/params file is written atomically (tmp + os.replace). Units: one env step = one gait step =
-128 physics steps (`PHYSICS_STEPS_PER_ENV_STEP`).
+128 physics steps (`PHYSICS_STEPS_PER_ENV_STEP`). The run dir's file names, identity and resume checks live
+in `op3mjx.run_dir`; metrics.csv, TensorBoard and the progress bar in `op3mjx.reporter`.
 
 Exit codes: 0 done; 2 bad input, out-dir conflict, corrupt or mismatched checkpoint (message on stderr).
 """
@@ -59,13 +60,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import io
-import math
 import os
 import shlex
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -76,280 +75,23 @@ from op3mjx.algos import ALGORITHMS, CheckpointError, CheckpointMismatchError
 from op3mjx.brax_env import randomization_fn, training_env
 from op3mjx.networks import (FORMAT, NetworkConfig, deterministic_policy, load_run, network_factory,
                              policy_actions, write_params)
-from op3mjx.run_config import (ENV_FLAG_FIELDS, EVAL_SEED, LOOP_ALGOS, Plan, RunConfig, preprocessor_class,
-                               to_argv, validate)
+from op3mjx.reporter import (METRIC_COLUMNS, PHYSICS_STEPS_PER_ENV_STEP, Reporter, finite,
+                             training_time_over_sessions, write_final_tb)
+from op3mjx.run_config import ENV_FLAG_FIELDS, EVAL_SEED, LOOP_ALGOS, RunConfig, preprocessor_class, to_argv, validate
+from op3mjx.run_dir import (CHECKPOINT_SUBDIR, CONFIG_FILE, EVAL_RECORD_FILE, METRICS_FILE, POLICY_CHECK_FILE,
+                            PORTABLE_CHECKPOINT_SUBDIR, PREVIOUS_SUMMARY_FILE, SUMMARY_FILE, inspect_out_dir,
+                            run_identity, sim_changes)
 from op3mjx.typed_config import RunConfigError, field_keys, type_name
 
-PHYSICS_STEPS_PER_ENV_STEP = env_lib.WINDOW  # 128 physics steps per gait (env) step
-CHECKPOINT_SUBDIR, PORTABLE_CHECKPOINT_SUBDIR = "checkpoints", "checkpoints_portable"
+# names this module held before the run dir (op3mjx.run_dir) and the reporter (op3mjx.reporter) moved out,
+# kept for the tests and scripts that use op3mjx.train.<name>
+from op3mjx.reporter import REWARD_TERMS  # noqa: F401
+from op3mjx.run_dir import TB_DIR, checkpointed_update  # noqa: F401
+from op3mjx.run_dir import checkpoint_steps as _checkpoint_steps  # noqa: F401
+from op3mjx.run_dir import inspect_out_dir as _inspect_out_dir  # noqa: F401
+from op3mjx.run_dir import run_identity as _identity  # noqa: F401
+
 MAX_CHECKPOINTS = 3
-CONFIG_FILE, METRICS_FILE, SUMMARY_FILE = "config.json", "metrics.csv", "summary.json"
-PREVIOUS_SUMMARY_FILE = "summary.previous.json"  # the summary of a complete run that --resume extends
-POLICY_CHECK_FILE, TB_DIR = "policy_check.npz", "tb"  # params.msgpack, policy.json: op3mjx.networks
-EVAL_RECORD_FILE = "eval_record.npz"
-
-METRIC_COLUMNS = (
-    "session", "env_steps", "update_step", "physics_steps", "timestamp", "session_time_s", "steps_per_s",
-    "physics_steps_per_s", "source", "episodes", "episode_return", "episode_length", "success_rate",
-    "fall_rate", "timeout_rate", "nonfinite_rate", "distance_m", "reward_forward", "reward_lateral",
-    "reward_descent", "reward_acc_std", "reward_fall_remaining", "reward_success_bonus",
-    "eval_episode_return", "eval_success_rate", "eval_distance_m",
-)
-REWARD_TERMS = env_lib.REWARD_TERMS
-
-
-# ----------------------------------------------------------------------------------- run directory ---
-
-def _identity(plan: Plan) -> dict:
-    """What must match for a resume to continue the same run (JSON form)."""
-    c = plan.config
-    return run_io.jsonable({
-        "algo": c.algo, "preprocess": c.preprocess, "terrain": c.terrain, "num_envs": c.num_envs,
-        "seed": c.seed, "episode_steps": c.episode_steps, "algo_config": plan.algo_config,
-        "env_config": plan.env_config, "network": plan.network, "freeze_normalizer": c.freeze_normalizer,
-    })
-
-
-def _sim_changes(there: scene.SimConfig, here: scene.SimConfig) -> str:
-    """'iterations 2 there, 1 here; ...' for the SimConfig fields that differ."""
-    return "; ".join(f"{f.name} {getattr(there, f.name)!r} there, {getattr(here, f.name)!r} here"
-                     for f in dataclasses.fields(here) if getattr(there, f.name) != getattr(here, f.name))
-
-
-def _with_legacy_fields(identity: dict) -> dict:
-    """A stored identity with the sim fields it predates at the values it ran with (SimConfig.LEGACY_FIELDS)."""
-    sim = identity.get("env_config", {}).get("sim")
-    if not isinstance(sim, dict):
-        return identity
-    return {**identity, "env_config": {**identity["env_config"], "sim": {**scene.SimConfig.LEGACY_FIELDS, **sim}}}
-
-
-def _flatten(d: Any, prefix: str = "") -> dict:
-    if isinstance(d, dict):
-        out = {}
-        for k, v in d.items():
-            out.update(_flatten(v, f"{prefix}{k}."))
-        return out
-    return {prefix[:-1]: d}
-
-
-def _checkpoint_steps(ckpt_dir: Path) -> list[int]:
-    if not ckpt_dir.is_dir():
-        return []
-    return sorted(int(p.name) for p in ckpt_dir.iterdir() if p.is_dir() and p.name.isdigit())
-
-
-def checkpointed_update(out: Path) -> int:
-    """The update a resume of the run in `out` continues from (0: no checkpoint), full or portable."""
-    return max([0, *_checkpoint_steps(out / CHECKPOINT_SUBDIR), *_checkpoint_steps(out / PORTABLE_CHECKPOINT_SUBDIR)])
-
-
-def _latest_checkpoint(out: Path) -> tuple[int | None, dict | None, Path | None]:
-    """(update, meta, folder) of the checkpoint a resume continues from: the furthest of the full and the
-    portable ones, the full one on a tie (as `loop.train` picks). CheckpointError if unreadable."""
-    from op3mjx.algos import checkpoint as ckpt_lib
-    best = (None, None, None)
-    for sub in (CHECKPOINT_SUBDIR, PORTABLE_CHECKPOINT_SUBDIR):
-        if not _checkpoint_steps(out / sub):
-            continue
-        checkpointer = ckpt_lib.Checkpointer(str(out / sub), None)
-        try:
-            latest = checkpointer.latest_step()
-            if latest is not None and (best[0] is None or latest > best[0]):
-                best = (latest, checkpointer.read_meta(latest), out / sub)
-        finally:
-            checkpointer.close()
-    return best
-
-
-@dataclasses.dataclass
-class _DirState:
-    previous: dict | None  # the stored config.json
-    start_update: int
-    start_env_steps: int
-    complete_summary: dict | None  # summary.json of an already complete, identical run
-
-
-def _inspect_out_dir(plan: Plan) -> _DirState:
-    """Checks `out_dir` against the plan (fresh / resume / conflict); raises RunConfigError on conflicts."""
-    cfg, out = plan.config, Path(plan.config.out_dir)
-    if out.exists() and not out.is_dir():
-        raise RunConfigError(f"--out {out} exists and is not a directory")
-    previous = None
-    if (out / CONFIG_FILE).is_file():
-        try:
-            previous = run_io.read_json(out / CONFIG_FILE)
-            if previous.get("format") != FORMAT:
-                raise ValueError(f"format {previous.get('format')!r}")
-        except (OSError, ValueError, AttributeError) as e:
-            raise RunConfigError(f"{out / CONFIG_FILE} is not a readable op3mjx.train config ({e}); "
-                                 "use another --out") from e
-        old = _flatten(_with_legacy_fields(previous.get("identity", {})))
-        new = _flatten(_identity(plan))
-        diffs = [f"{k}: {old[k]!r} in the run dir, {new[k]!r} now" for k in sorted(new) if k in old and old[k] != new[k]]
-        if diffs:
-            raise RunConfigError(f"{out} holds a run with a different config ({'; '.join(diffs)}); "
-                                 "use another --out for a different config")
-    last_update = checkpointed_update(out)
-    if not cfg.resume:
-        if last_update:
-            raise RunConfigError(f"{out} already holds checkpoints (latest update {last_update}); pass --resume "
-                                 "to continue that run, or use another --out (nothing is overwritten)")
-        if previous is not None:
-            raise RunConfigError(f"{out} already holds a run ({CONFIG_FILE}); pass --resume to continue it, "
-                                 "or use another --out (nothing is overwritten)")
-        return _DirState(None, 0, 0, None)
-    summary = None
-    if previous is not None and (out / SUMMARY_FILE).is_file():
-        try:
-            summary = run_io.read_json(out / SUMMARY_FILE)
-        except (OSError, ValueError):
-            summary = None
-    if cfg.algo not in LOOP_ALGOS:
-        if summary is not None and summary.get("requested_timesteps") == cfg.timesteps:
-            return _DirState(previous, 0, 0, summary)
-        if previous is not None:
-            raise RunConfigError(f"{out} holds an unfinished {cfg.algo} run and {cfg.algo} cannot resume "
-                                 "(brax's ppo.train has no exact resume); use --algo ppo for resumable runs, "
-                                 "or another --out")
-        return _DirState(None, 0, 0, None)
-    if not last_update:
-        return _DirState(previous, 0, 0, None)
-    latest, meta, where = _latest_checkpoint(out)
-    if latest is None:
-        return _DirState(previous, 0, 0, None)
-    if meta.get("algorithm") != cfg.algo:
-        raise CheckpointMismatchError(f"checkpoint {where / str(latest)} was written by "
-                                      f"{meta.get('algorithm')!r}, this run is {cfg.algo!r}")
-    env_steps = int(meta.get("env_steps", latest * plan.steps_per_update))
-    if latest > plan.total_updates:
-        raise RunConfigError(f"the latest checkpoint in {out} is at update {latest} ({env_steps} env steps), "
-                             f"beyond the requested --timesteps {cfg.timesteps} ({plan.total_updates} updates)")
-    if summary is not None and latest == plan.total_updates and summary.get("requested_timesteps") == cfg.timesteps:
-        return _DirState(previous, latest, env_steps, summary)
-    return _DirState(previous, latest, env_steps, None)
-
-
-# ----------------------------------------------------------------------------------- metrics ---
-
-def _finite(x: Any) -> float | None:
-    try:
-        x = float(x)
-    except (TypeError, ValueError):
-        return None
-    return x if math.isfinite(x) else None
-
-
-def training_time_over_sessions(rows: list[dict], session: int, this_session_s: float) -> float:
-    """Training time (s, compiles included) of the work a run kept: each earlier session's `session_time_s`
-    at its last metrics row kept on resume (what it did after its last checkpoint was redone, so it is not
-    counted) plus `this_session_s`, the time of session `session`."""
-    earlier: dict[str, float] = {}
-    for r in rows:
-        t = _finite(r.get("session_time_s"))
-        if str(r.get("session")) != str(session) and t is not None:
-            earlier[str(r["session"])] = max(earlier.get(str(r["session"]), 0.0), t)
-    return sum(earlier.values()) + this_session_s
-
-
-def _metrics_row(metrics: dict, env_steps: int, plan: Plan, session: int, session_time: float,
-                 sps: float | None) -> dict:
-    m = metrics
-    row = {"session": session, "env_steps": int(env_steps),
-           "update_step": int(m.get("update_step", env_steps // plan.steps_per_update)),
-           "physics_steps": int(env_steps) * PHYSICS_STEPS_PER_ENV_STEP, "timestamp": round(time.time(), 3),
-           "session_time_s": session_time, "steps_per_s": sps,
-           "physics_steps_per_s": None if sps is None else sps * PHYSICS_STEPS_PER_ENV_STEP}
-    episodes = _finite(m.get("training/episodes"))
-    if plan.config.algo in LOOP_ALGOS:  # means over the training episodes that ended since the last report
-        row.update(source="train", episodes=episodes or 0.0)
-    if plan.config.algo in LOOP_ALGOS and episodes:
-        p = "training/episode_"
-        row.update(episode_return=_finite(m.get(p + "sum_reward")),
-                   episode_length=_finite(m.get(p + "length")), success_rate=_finite(m.get(p + "success")),
-                   fall_rate=_finite(m.get(p + "fell")), timeout_rate=_finite(m.get(p + "timeout")),
-                   nonfinite_rate=_finite(m.get(p + "nonfinite")), distance_m=_finite(m.get(p + "distance")),
-                   **{f"reward_{t}": _finite(m.get(p + t)) for t in REWARD_TERMS})
-    elif plan.config.algo not in LOOP_ALGOS and "eval/episode_reward" in m:  # ppo_brax: brax's evaluator
-        p = "eval/episode_"
-        row.update(source="eval", episodes=None, episode_return=_finite(m.get(p + "reward")),
-                   episode_length=_finite(m.get("eval/avg_episode_length")),
-                   success_rate=_finite(m.get(p + "success")), fall_rate=_finite(m.get(p + "fell")),
-                   timeout_rate=_finite(m.get(p + "timeout")), nonfinite_rate=_finite(m.get(p + "nonfinite")),
-                   distance_m=_finite(m.get(p + "distance")),
-                   **{f"reward_{t}": _finite(m.get(p + t)) for t in REWARD_TERMS})
-    if "eval/episode_reward" in m:  # brax's evaluator (ppo_brax, or --train-eval-envs > 0)
-        row.update(eval_episode_return=_finite(m["eval/episode_reward"]),
-                   eval_success_rate=_finite(m.get("eval/episode_success")),
-                   eval_distance_m=_finite(m.get("eval/episode_distance")))
-    return row
-
-
-_TB_SKIP = ("acc_sum_", "acc_sq_sum_", "acc_count")
-
-
-class _Reporter:
-    """progress_fn of the training loop: metrics.csv, TensorBoard, tqdm bar, timings."""
-
-    def __init__(self, plan: Plan, out: Path, session: int, rows: list[dict], start_env_steps: int,
-                 t0: float, progress: bool, tb_purge_step: int | None):
-        from tensorboardX import SummaryWriter
-
-        self.plan, self.out, self.session, self.rows = plan, out, session, rows
-        self.start_env_steps, self.t0 = start_env_steps, t0
-        self.calls: list[tuple[float, int]] = []  # (time, env steps) of reports after training started
-        self.last_env_steps = start_env_steps
-        self.tb = SummaryWriter(logdir=str(out / TB_DIR), purge_step=tb_purge_step, flush_secs=30)
-        self.bar = None
-        if progress:
-            from tqdm import tqdm
-            c = plan.config
-            self.bar = tqdm(total=plan.planned_env_steps, initial=start_env_steps, unit="step", unit_scale=True,
-                            desc=f"{c.algo}/{c.preprocess}/{c.terrain}", dynamic_ncols=True, file=sys.stderr,
-                            smoothing=0.3)
-            self.bar.set_postfix_str("compiling...")
-
-    def __call__(self, env_steps: int, metrics: dict) -> None:
-        now, env_steps = time.time(), int(env_steps)
-        sps = _finite(metrics.get("training/sps"))
-        if sps is None and self.calls and env_steps > self.calls[-1][1]:
-            sps = (env_steps - self.calls[-1][1]) / max(now - self.calls[-1][0], 1e-9)
-        if env_steps > self.start_env_steps:
-            self.calls.append((now, env_steps))
-        row = _metrics_row(metrics, env_steps, self.plan, self.session, now - self.t0, sps)
-        self.rows.append(row)
-        run_io.write_csv(self.out / METRICS_FILE, METRIC_COLUMNS, self.rows)
-        for k, v in metrics.items():
-            x = _finite(v)
-            if x is not None and not any(s in k for s in _TB_SKIP) and not isinstance(v, bool):
-                self.tb.add_scalar(k, x, env_steps)
-        for k in ("episode_return", "success_rate", "distance_m", "physics_steps_per_s"):
-            if row.get(k) is not None:
-                self.tb.add_scalar(f"run/{k}", row[k], env_steps)
-        self.tb.flush()
-        if self.bar is not None:
-            self.bar.update(max(env_steps - self.last_env_steps, 0))
-            ret = row.get("episode_return")
-            self.bar.set_postfix_str(f"sps={sps or 0:,.0f} return={'-' if ret is None else f'{ret:.2f}'}")
-        self.last_env_steps = max(self.last_env_steps, env_steps)
-
-    def timings(self) -> dict:
-        """Time to the first report after training started, steady throughput after it, compile estimate."""
-        out = {"time_to_first_progress_s": None, "env_steps_per_s_steady": None, "compile_time_s": None}
-        if not self.calls:
-            return out
-        (t1, s1), (tn, sn) = self.calls[0], self.calls[-1]
-        out["time_to_first_progress_s"] = t1 - self.t0
-        if len(self.calls) > 1 and tn > t1:
-            steady = (sn - s1) / (tn - t1)
-            out["env_steps_per_s_steady"] = steady
-            out["compile_time_s"] = max((t1 - self.t0) - (s1 - self.start_env_steps) / steady, 0.0)
-        return out
-
-    def close(self):
-        if self.bar is not None:
-            self.bar.close()
-        self.tb.close()
 
 
 # ----------------------------------------------------------------------------------- run ---
@@ -367,7 +109,7 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
     plan = validate(config)
     cfg = plan.config
     out = Path(cfg.out_dir)
-    state = _inspect_out_dir(plan)
+    state = inspect_out_dir(plan)
     if state.complete_summary is not None:
         _log(f"{out} already holds this run, complete ({SUMMARY_FILE}); nothing to do")
         return state.complete_summary
@@ -394,7 +136,7 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
         "format": FORMAT,
         "run_config": cfg,
         "cli": "python -m op3mjx.train " + shlex.join(to_argv(dataclasses.replace(cfg, resume=False))),
-        "identity": _identity(plan),
+        "identity": run_identity(plan),
         "resolved": {"algo_config": plan.algo_config, "env_config": plan.env_config, "network": plan.network},
         "derived": {"observation_size": obs_size, "action_size": action_size,
                     "steps_per_update": plan.steps_per_update, "total_updates": plan.total_updates,
@@ -416,7 +158,7 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
         _log(f"resuming {out} from update {state.start_update} ({state.start_env_steps} env steps)")
 
     t_train = time.time()
-    reporter = _Reporter(plan, out, session, rows, state.start_env_steps, t_train, progress,
+    reporter = Reporter(plan, out, session, rows, state.start_env_steps, t_train, progress,
                          tb_purge_step=state.start_env_steps + 1 if state.previous is not None else None)
     entry = ALGORITHMS[cfg.algo]
     kwargs = dict(num_envs=cfg.num_envs, episode_length=cfg.episode_steps, seed=cfg.seed, config=plan.algo_config,
@@ -434,7 +176,7 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
             warm = load_run(cfg.init_from)
             kwargs["init_params"] = warm.params
             if warm.env_config.sim != plan.env_config.sim:
-                _log(f"note: {cfg.init_from} was trained in other physics ({_sim_changes(warm.env_config.sim, plan.env_config.sim)}); "
+                _log(f"note: {cfg.init_from} was trained in other physics ({sim_changes(warm.env_config.sim, plan.env_config.sim)}); "
                      "to train in its physics, --set env.sim.FIELD=VALUE")
         if not resuming and (cfg.init_from is not None or cfg.init_std is not None or cfg.init_action is not None):
             start = "a fresh policy" if cfg.init_from is None else f"warm start from {cfg.init_from}"
@@ -494,26 +236,16 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
         "physics_steps_per_s_steady": None if steady is None else steady * PHYSICS_STEPS_PER_ENV_STEP,
         **timings,
         "setup_time_s": t_train - t_start, "eval_time_s": eval_time, "total_time_s": time.time() - t_start,
-        "final_train_metrics": {k: v if v is None or isinstance(v, (int, float)) else _finite(v)
+        "final_train_metrics": {k: v if v is None or isinstance(v, (int, float)) else finite(v)
                                 for k, v in (rows[-1] if rows else {}).items()
                                 if k not in ("session", "timestamp", "source")},
         "eval": eval_summary, "eval_episodes": cfg.eval_episodes, "eval_seed": cfg.eval_seed,
         "device": env_info["device"],
     }
     summary = run_io.jsonable(summary)
-    _write_final_tb(out, eval_summary, env_steps)
+    write_final_tb(out, eval_summary, env_steps)
     run_io.write_json(out / SUMMARY_FILE, summary)
     return summary
-
-
-def _write_final_tb(out: Path, eval_summary: dict, env_steps: int) -> None:
-    from tensorboardX import SummaryWriter
-    w = SummaryWriter(logdir=str(out / TB_DIR))
-    for k, v in eval_summary.items():
-        if _finite(v) is not None:
-            w.add_scalar(f"final_eval/{k}", float(v), env_steps)
-    w.close()
-
 
 # ----------------------------------------------------------------------------------- CLI ---
 

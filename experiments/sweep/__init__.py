@@ -29,7 +29,7 @@ refused.
 --report-only trains nothing: it rewrites summary.csv, summary.md and the figures from the cells finished in
 OUT (e.g. after a sweep cut before its figures). --merge-from DIR does the same after copying in the cells
 finished in DIR, a copy of the same sweep from another machine, and the cells cut there with their portable
-checkpoint (`train.PORTABLE_CHECKPOINT_SUBDIR`, the learner state alone: a few MB where the full checkpoint
+checkpoint (`op3mjx.run_dir.PORTABLE_CHECKPOINT_SUBDIR`, the learner state alone: a few MB where the full checkpoint
 of 8192 envs is ~0.9 GB), so that the next run here (or on a third machine given OUT) resumes them.
 
 Outputs in OUT (default results/sweep_<preset>/):

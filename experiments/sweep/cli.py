@@ -19,8 +19,9 @@ from experiments.sweep.plan import Plan, acquire_lock, make_plan, resolve_settin
 from experiments.sweep.presets import PRESETS, VALID_ALGOS, SweepError, log_line
 from experiments.sweep.report import report_only, write_report
 from experiments.sweep.runner import cells_to_run, execute, worker_gpu_env
-from op3mjx import jax_setup, run_io, train
+from op3mjx import jax_setup, run_io
 from op3mjx.run_config import validate
+from op3mjx.run_dir import checkpointed_update
 
 
 def probe_backend() -> tuple[str, int] | None:
@@ -161,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.dry_run:
         for c in plan.cells:
             log_line(f"  {c.name}{' (+records)' if c.record else ''}: {c.run_config.out_dir}")
-        order = [f"{c.name} (cut at update {k})" if (k := train.checkpointed_update(Path(c.run_config.out_dir)))
+        order = [f"{c.name} (cut at update {k})" if (k := checkpointed_update(Path(c.run_config.out_dir)))
                  else c.name for c in cells_to_run(plan)]
         log_line(f"to run, in this order: {', '.join(order) or 'nothing'}")
         return 0

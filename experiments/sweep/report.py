@@ -20,7 +20,7 @@ from experiments.sweep.plan import (Cell, Plan, acquire_lock, check_out_dir, rea
 from experiments.sweep.presets import (BASELINE_FILE, BASELINE_RECORD, CELLS_DIR, CONFIG_FILE, FIGURES_DIR,
                                        RECORDS_DIR, SUMMARY_CSV, SUMMARY_MD, SweepError, fmt_s, log_line)
 from op3mjx import provenance, run_io
-from op3mjx.train import CHECKPOINT_SUBDIR, PORTABLE_CHECKPOINT_SUBDIR, TB_DIR, checkpointed_update
+from op3mjx.run_dir import CHECKPOINT_SUBDIR, PORTABLE_CHECKPOINT_SUBDIR, TB_DIR, checkpointed_update
 
 
 def cell_devices(run_dir: Path, summary: dict) -> str | None:

@@ -26,6 +26,7 @@ from experiments.sweep.report import write_summaries
 from op3mjx import deploy, export, networks, provenance, rollout, run_io, train
 from op3mjx import env as env_lib
 from op3mjx.run_config import validate
+from op3mjx.run_dir import EVAL_RECORD_FILE, checkpointed_update
 
 
 def run_baseline(out: Path, run_config, eval_episodes: int, eval_seed: int) -> dict:
@@ -57,13 +58,13 @@ def run_cell(cell: Cell, out: Path, progress: bool) -> dict:
     status = "skipped (finished)"
     t0 = time.time()
     if read_cell_summary(run_dir) is None:
-        status = "resumed from checkpoint" if train.checkpointed_update(run_dir) else "trained"
+        status = "resumed from checkpoint" if checkpointed_update(run_dir) else "trained"
         train.run(cfg, progress=progress)
     rec_json = out / RECORDS_DIR / f"{cell.name}.json"
     if cell.record and not record_done(rec_json):
         t1 = time.time()
-        if (run_dir / train.EVAL_RECORD_FILE).is_file():  # the final evaluation recorded episode 0
-            run_io.atomic_write_bytes(rec_json.with_suffix(".npz"), (run_dir / train.EVAL_RECORD_FILE).read_bytes())
+        if (run_dir / EVAL_RECORD_FILE).is_file():  # the final evaluation recorded episode 0
+            run_io.atomic_write_bytes(rec_json.with_suffix(".npz"), (run_dir / EVAL_RECORD_FILE).read_bytes())
             eval_summary = read_cell_summary(run_dir)["eval"]
         else:  # a run dir from before train.run kept its record: evaluate again, with the record
             policy, env_config = networks.load_policy(run_dir)
@@ -233,7 +234,7 @@ def cells_to_run(plan: Plan) -> list[Cell]:
     todo = [c for c in plan.cells if read_cell_summary(Path(c.run_config.out_dir)) is None
             or (c.record and not record_done(plan.out / RECORDS_DIR / f"{c.name}.json"))
             or policy_export_pending(Path(c.run_config.out_dir))]
-    return sorted(todo, key=lambda c: train.checkpointed_update(Path(c.run_config.out_dir)) == 0)
+    return sorted(todo, key=lambda c: checkpointed_update(Path(c.run_config.out_dir)) == 0)
 
 
 def execute(plan: Plan, config: dict, baseline_run_config) -> list[str]:
