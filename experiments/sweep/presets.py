@@ -80,15 +80,18 @@ PRESETS: dict[str, Preset] = {
 # ------------------------------------------------------------------------------------ small helpers ---
 
 def log_line(msg: str) -> None:
+    """One '[sweep] ...' progress line on stdout, flushed."""
     print(f"[sweep] {msg}", flush=True)
 
 
 def fmt_s(seconds: float) -> str:
+    """A duration (s) as '1m05s' or '42s'."""
     seconds = int(round(seconds))
     return f"{seconds // 60}m{seconds % 60:02d}s" if seconds >= 60 else f"{seconds}s"
 
 
 def split_list(values: Sequence[str] | None) -> list[str] | None:
+    """A flag's values, comma- or space-separated, as one list (None: the flag was not given)."""
     if values is None:
         return None
     out = [v.strip() for item in values for v in str(item).split(",") if v.strip()]
@@ -118,6 +121,7 @@ def parse_seeds(values: Sequence[str] | None) -> tuple[int, ...] | None:
 
 
 def check_names(kind: str, flag: str, names: list[str], valid: Sequence[str]) -> list[str]:
+    """`names` if it is not empty, names each at most once and only `valid` ones; else SweepError naming `flag`."""
     unknown = [n for n in names if n not in valid]
     if unknown:
         raise SweepError(f"unknown {kind} {', '.join(map(repr, unknown))} ({flag}); valid: {', '.join(valid)}")
