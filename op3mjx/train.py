@@ -51,7 +51,11 @@ Run directory (`out_dir`)::
 Every JSON/CSV/params file is written atomically (tmp + os.replace). Units: one env step = one gait step =
 128 physics steps (`PHYSICS_STEPS_PER_ENV_STEP`).
 
-Exit codes: 0 done; 2 bad input, out-dir conflict, corrupt or mismatched checkpoint (message on stderr).
+Exit codes: 0 done; 1 training diverged (a non-finite loss or parameter: the run stops at that update, keeps
+its last checkpoint and writes no summary); 2 bad input (NaN or infinite settings included), out-dir
+conflict, no readable or a mismatched checkpoint (message on stderr). `--resume` continues from the newest
+readable checkpoint, with a warning naming any unreadable newer one and the updates lost; a metrics.csv
+row cut short is repaired (its lost cells empty) with a warning.
 """
 
 from __future__ import annotations
@@ -73,12 +77,13 @@ from op3mjx import env as env_lib
 from op3mjx import preprocess as preprocess_lib
 from op3mjx import gait, provenance, run_io, scene
 from op3mjx.algos import ALGORITHMS, CheckpointError, CheckpointMismatchError
+from op3mjx.algos.loop import NonFiniteTrainingError
 from op3mjx.brax_env import randomization_fn, training_env
 from op3mjx.networks import (FORMAT, NetworkConfig, deterministic_policy, load_run, network_factory,
                              policy_actions, write_params)
 from op3mjx.run_config import (ENV_FLAG_FIELDS, EVAL_SEED, LOOP_ALGOS, Plan, RunConfig, preprocessor_class,
                                to_argv, validate)
-from op3mjx.typed_config import RunConfigError, field_keys, type_name
+from op3mjx.typed_config import RunConfigError, field_keys, finite_float, finite_floats, type_name
 
 PHYSICS_STEPS_PER_ENV_STEP = env_lib.WINDOW  # 128 physics steps per gait (env) step
 CHECKPOINT_SUBDIR, PORTABLE_CHECKPOINT_SUBDIR = "checkpoints", "checkpoints_portable"
@@ -145,21 +150,23 @@ def checkpointed_update(out: Path) -> int:
 
 
 def _latest_checkpoint(out: Path) -> tuple[int | None, dict | None, Path | None]:
-    """(update, meta, folder) of the checkpoint a resume continues from: the furthest of the full and the
-    portable ones, the full one on a tie (as `loop.train` picks). CheckpointError if unreadable."""
+    """(update, meta, folder) of the checkpoint a resume continues from: the newest readable one of the
+    full and the portable ones, the full one on a tie, as `loop.train` picks (every array is read to
+    know; a warning names unreadable newer ones). CheckpointError if none is readable."""
     from op3mjx.algos import checkpoint as ckpt_lib
-    best = (None, None, None)
-    for sub in (CHECKPOINT_SUBDIR, PORTABLE_CHECKPOINT_SUBDIR):
-        if not _checkpoint_steps(out / sub):
-            continue
-        checkpointer = ckpt_lib.Checkpointer(str(out / sub), None)
-        try:
-            latest = checkpointer.latest_step()
-            if latest is not None and (best[0] is None or latest > best[0]):
-                best = (latest, checkpointer.read_meta(latest), out / sub)
-        finally:
-            checkpointer.close()
-    return best
+    checkpointers = [ckpt_lib.Checkpointer(str(out / sub), None) if _checkpoint_steps(out / sub) else None
+                     for sub in (CHECKPOINT_SUBDIR, PORTABLE_CHECKPOINT_SUBDIR)]
+    try:
+        candidates = ckpt_lib.resume_candidates(*checkpointers)
+        if not candidates:
+            return None, None, None
+        checkpointer, update, meta = ckpt_lib.restore_newest_readable(
+            candidates, lambda c, step: c.check_readable(step), set_aside=False, warn=lambda m: _log(f"warning: {m}"))
+        return update, meta, Path(checkpointer.directory)
+    finally:
+        for c in checkpointers:
+            if c is not None:
+                c.close()
 
 
 @dataclasses.dataclass
@@ -409,8 +416,13 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
 
     rows: list[dict] = []
     if state.previous is not None and (out / METRICS_FILE).is_file():
-        rows = [r for r in run_io.read_csv(out / METRICS_FILE)
-                if r.get("env_steps") and int(r["env_steps"]) <= state.start_env_steps]
+        stored, repairs = run_io.read_csv_checked(out / METRICS_FILE)
+        kept = [r.get("env_steps", "").isdigit() and int(r["env_steps"]) <= state.start_env_steps for r in stored]
+        for index, what in repairs:
+            fate = ("" if index is None else "; kept so (its update is before the checkpoint, not redone)"
+                    if kept[index] else "; dropped: this session logs that update again")
+            _log(f"warning: {out / METRICS_FILE} was damaged: {what}{fate}")
+        rows = [r for r, keep in zip(stored, kept) if keep]
     run_io.write_csv(out / METRICS_FILE, METRIC_COLUMNS, rows)
     if resuming:
         _log(f"resuming {out} from update {state.start_update} ({state.start_env_steps} env steps)")
@@ -453,6 +465,11 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
     env_steps = int(final_metrics.get("env_steps", reporter.last_env_steps)) if cfg.algo in LOOP_ALGOS \
         else reporter.last_env_steps
     params = jax.device_get(params)
+    nonfinite = sum(int(np.sum(~np.isfinite(x))) for x in map(np.asarray, jax.tree_util.tree_leaves(params))
+                    if np.issubdtype(x.dtype, np.floating))
+    if nonfinite:  # ppo_brax (our loops stop at the first such update): nothing is written
+        raise NonFiniteTrainingError(f"training diverged: {nonfinite} trained parameter values are not finite; "
+                                     "no params, evaluation, summary or export are written")
 
     # trained params + what rebuilds the policy
     write_params(out, params, cfg.algo, env_steps, plan.network, plan.env_config, obs_size, action_size)
@@ -531,21 +548,13 @@ def _list_keys(algo: str, preprocess: str) -> str:
     return "\n".join(lines)
 
 
-def _action_values(text: str) -> tuple[float, ...]:
-    """--start-at-action's comma-separated numbers (range and count are checked with the rest of the config)."""
-    try:
-        return tuple(float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m op3mjx.train", formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Train one RL algorithm on the OP3 gait-adjustment env, evaluate it, write a run dir.",
         epilog="Run dir: config.json, metrics.csv, tb/, checkpoints/, params.msgpack, policy.json, "
                "policy_check.npz, eval_record.npz, summary.json (last, only when complete). Exit code 2: bad "
-               "input, out-dir conflict, corrupt or mismatched checkpoint.")
+               "input, out-dir conflict, no readable or a mismatched checkpoint; 1: training diverged (non-finite).")
     p.add_argument("--algo", default="ppo", choices=tuple(ALGORITHMS), help="algorithm (default ppo)")
     p.add_argument("--preprocess", default="wavelet", choices=preprocess_lib.PREPROCESSINGS,
                    help="accelerometer-window preprocessing (default wavelet)")
@@ -568,13 +577,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-evals", type=int, default=20, help="progress points (reports/evals) over training")
     p.add_argument("--train-eval-envs", type=int, default=0,
                    help="envs of brax's evaluator at each progress point (0: off; ppo_brax always evaluates)")
-    p.add_argument("--time-budget", type=float, default=None, metavar="SECONDS",
+    p.add_argument("--time-budget", type=finite_float, default=None, metavar="SECONDS",
                    help="stop training after SECONDS of wall-clock (compile included), then evaluate and save "
                         "as usual; --resume continues it (not for ppo_brax)")
     p.add_argument("--init-from", default=None, metavar="RUN_DIR",
                    help="start from the trained params of this finished run (same network and observation "
                         "size; e.g. a curriculum stage); not for ppo_brax")
-    p.add_argument("--init-std", type=float, default=None, metavar="STD",
+    p.add_argument("--init-std", type=finite_float, default=None, metavar="STD",
                    help="start exploring with this pre-tanh action std in every state, from a fresh init or "
                         "--init-from (default: the warm start's own, a fresh init's ~0.69); not for ppo_brax")
     p.add_argument("--freeze-normalizer", action="store_true",
@@ -584,7 +593,7 @@ def build_parser() -> argparse.ArgumentParser:
     start.add_argument("--start-at-default-gait", action="store_true",
                        help="a fresh policy starts at mean action 0 in every state (the default gait) and learns "
                             "adjustments from there; not with --init-from or ppo_brax")
-    start.add_argument("--start-at-action", type=_action_values, default=None, metavar="A1,...,A6",
+    start.add_argument("--start-at-action", type=finite_floats, default=None, metavar="A1,...,A6",
                        help="like --start-at-default-gait, at this constant mean action (policy units in (-1, 1), "
                             f"in the order {', '.join(gait.POLICY_PARAM_NAMES)}; e.g. a gait found by search)")
     p.add_argument("--randomize", action="store_true",
@@ -634,6 +643,9 @@ def main(argv: list[str] | None = None) -> int:
     except (RunConfigError, CheckpointError, CheckpointMismatchError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except NonFiniteTrainingError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
     ev = summary["eval"]
     print(f"done: {args.out}: {summary['env_steps']} env steps in {summary['training_time_s']:.1f} s; eval "
           f"success {ev['success_rate']:.2f}, return {ev['mean_return']:.2f}, distance {ev['mean_distance_m']:.3f} m"

@@ -3,13 +3,16 @@
 `convert(value, hint, name)` parses a value by its field's type hint (ints, floats, bools as true/false,
 tuples as comma lists, `none` for optional fields, nested dataclasses from dicts); `from_dict` builds a
 dataclass from a JSON dict; `apply_overrides` replaces nested fields by dotted paths. Every failure is a
-`RunConfigError` naming the key.
+`RunConfigError` naming the key. Floats must be finite: NaN and +-inf are refused wherever a setting is
+parsed (`convert`), and `finite_float` / `finite_floats` are the argparse types of every float flag.
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
+import math
 import numbers
 import types
 import typing
@@ -50,11 +53,14 @@ def convert(value: Any, hint: Any, name: str) -> Any:
             if len(args) < len(typing.get_args(hint)):
                 return None
             fail()
+        errors = []
         for a in args:
             try:
                 return convert(value, a, name)
-            except RunConfigError:
-                continue
+            except RunConfigError as e:
+                errors.append(e)
+        if len(errors) == 1:  # Optional[X]: X's own reason
+            raise errors[0]
         fail()
     origin = typing.get_origin(hint)
     if origin is tuple:
@@ -103,19 +109,37 @@ def convert(value: Any, hint: Any, name: str) -> Any:
     if hint is float:
         if isinstance(value, (bool, np.bool_)):
             fail()
-        if isinstance(value, numbers.Real):
-            return float(value)
         if isinstance(value, str):
             try:
-                return float(value)
+                value = float(value)
             except ValueError:
                 fail()
-        fail()
+        if not isinstance(value, numbers.Real):
+            fail()
+        if not math.isfinite(value):
+            fail(" (settings must be finite numbers)")
+        return float(value)
     if hint is str:
         if isinstance(value, str):
             return value
         fail()
     return value
+
+
+def finite_float(text: str) -> float:
+    """argparse `type=` of a float flag: the number in `text`, refusing NaN and +-inf (one-line usage error)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def finite_floats(text: str) -> tuple[float, ...]:
+    """argparse `type=` of a comma-separated list of floats (`0.5,1.5`), each finite (`finite_float`)."""
+    return tuple(finite_float(v.strip()) for v in text.split(",") if v.strip())
 
 
 def from_dict(cls: type, data: dict, name: str = "") -> Any:

@@ -22,18 +22,27 @@ into place when complete (atomic rename on POSIX), so a process killed
 mid-save leaves only a tmp directory, which ``latest_step`` ignores.  Saving
 is synchronous (no async thread) so that a returned ``save`` means "on disk".
 
-Restoring never silently falls back: an unreadable checkpoint raises
-``CheckpointError``; one written by another algorithm / env / network /
-env count raises ``CheckpointMismatchError`` (a ``ValueError``) naming the
-differing field or leaf.
+Restoring one step never silently falls back: an unreadable checkpoint
+raises ``CheckpointError``; one written by another algorithm / env /
+network / env count raises ``CheckpointMismatchError`` (a ``ValueError``)
+naming the differing field or leaf.  A resume (``restore_newest_readable``)
+tries the candidates newest first and continues from the first readable
+one, with a warning naming the unreadable ones and the updates lost; those
+are set aside as ``<step>.unreadable`` so that the run can save that step
+again.  The log noise of orbax's failed reads (asyncio tasks, each with a
+traceback) is silenced; the first failure is the error.
 """
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import json
 import logging
 import os
-from typing import Any, Dict, List, Optional, Tuple
+import shutil
+import sys
+from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tuple, TypeVar
 
 import jax
 import numpy as np
@@ -54,6 +63,37 @@ class CheckpointError(RuntimeError):
 
 class CheckpointMismatchError(ValueError):
     """A checkpoint is readable but belongs to a different setup."""
+
+
+UNREADABLE_SUFFIX = ".unreadable"  # an unreadable step set aside by a resume: <step>.unreadable
+_T = TypeVar("_T")
+
+
+def _reason(e: Exception) -> str:
+    """``Type: message`` of an orbax/tensorstore error, without the tensorstore spec it appends (one line)."""
+    text = str(e).split(" [tensorstore_spec")[0].splitlines()[0] if str(e) else ""
+    return f"{type(e).__name__}: {text[:200]}"
+
+
+@contextlib.contextmanager
+def _quiet_failed_reads() -> Iterator[None]:
+    """Silences what orbax's concurrent reads print when one fails: the sibling asyncio tasks' failures
+    (``asyncio`` / ``absl`` log records with tracebacks, and exceptions reaching ``sys.unraisablehook``
+    when the failed futures are collected, done here before the hook is put back)."""
+    loggers = [logging.getLogger(name) for name in ("asyncio", "absl")]
+    levels, hook = [lg.level for lg in loggers], sys.unraisablehook
+    for lg in loggers:
+        lg.setLevel(logging.CRITICAL)
+    sys.unraisablehook = lambda unraisable: None
+    try:
+        yield
+    except Exception:
+        gc.collect()
+        raise
+    finally:
+        sys.unraisablehook = hook
+        for lg, level in zip(loggers, levels):
+            lg.setLevel(level)
 
 
 def describe(tree: Any) -> List[Tuple[str, List[int], str]]:
@@ -101,13 +141,13 @@ class Checkpointer:
     def read_meta(self, step: int) -> Dict[str, Any]:
         path = os.path.join(self.directory, str(step))
         try:
-            out = self._manager.restore(int(step), args=ocp.args.Composite(
-                meta=ocp.args.JsonRestore()))
+            with _quiet_failed_reads():
+                out = self._manager.restore(int(step), args=ocp.args.Composite(
+                    meta=ocp.args.JsonRestore()))
             meta = out["meta"]
         except Exception as e:  # orbax raises many types
             raise CheckpointError(
-                f"checkpoint {path} is unreadable (metadata): "
-                f"{type(e).__name__}: {e}") from e
+                f"checkpoint {path} is unreadable (metadata): {_reason(e)}") from e
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:
             raise CheckpointError(
                 f"checkpoint {path} has no valid op3mjx metadata "
@@ -149,14 +189,7 @@ class Checkpointer:
         t_leaves, treedef = jax.tree_util.tree_flatten(target)
         abstract = _named([np.zeros(np.shape(x), np.asarray(x).dtype)
                            for x in t_leaves])
-        try:
-            out = self._manager.restore(int(step), args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(abstract)))
-            restored = out["state"]
-        except Exception as e:
-            raise CheckpointError(
-                f"checkpoint {path} is corrupt or unreadable: "
-                f"{type(e).__name__}: {e}") from e
+        restored = self._read_state(step, abstract)
         leaves = []
         for name, w in zip(sorted(abstract), t_leaves):
             x = np.asarray(restored[name])
@@ -167,6 +200,74 @@ class Checkpointer:
                     f"{x.dtype}, expected {wx.shape} {wx.dtype}")
             leaves.append(x)
         return jax.tree_util.tree_unflatten(treedef, leaves), meta
+
+
+    def _read_state(self, step: int, abstract: Dict[str, np.ndarray]) -> Dict[str, Any]:
+        """The arrays of ``step`` restored into ``abstract``'s shapes and dtypes; CheckpointError if unreadable."""
+        try:
+            with _quiet_failed_reads():
+                out = self._manager.restore(int(step), args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(abstract)))
+            return out["state"]
+        except Exception as e:
+            raise CheckpointError(
+                f"checkpoint {os.path.join(self.directory, str(step))} is corrupt or "
+                f"unreadable: {_reason(e)}") from e
+
+    def check_readable(self, step: int) -> Dict[str, Any]:
+        """The meta of ``step`` after reading every array it lists (what a restore reads; nothing is kept);
+        CheckpointError if any part is unreadable."""
+        meta = self.read_meta(step)
+        abstract = _named([np.zeros(shape, dtype) for _, shape, dtype in meta.get("leaves", [])])
+        self._read_state(step, abstract)
+        return meta
+
+    def set_aside(self, step: int) -> str:
+        """Renames the (unreadable) ``step`` to ``<step>.unreadable`` (replacing an older one); returns the new path."""
+        path = os.path.join(self.directory, str(step))
+        aside = path + UNREADABLE_SUFFIX
+        if os.path.isdir(aside):
+            shutil.rmtree(aside)
+        os.replace(path, aside)
+        self._manager.reload()
+        return aside
+
+
+def resume_candidates(*checkpointers: Optional[Checkpointer]) -> List[Tuple[Checkpointer, int]]:
+    """Every (checkpointer, step) a resume may continue from, in the order it tries them: newest step
+    first, on a tie the checkpointer given first (the full one before the portable one: an exact
+    resume); None entries are skipped."""
+    found = [(i, c, s) for i, c in enumerate(checkpointers) if c is not None for s in c.all_steps()]
+    return [(c, s) for _, c, s in sorted(found, key=lambda ics: (-ics[2], ics[0]))]
+
+
+def restore_newest_readable(candidates: Sequence[Tuple[Checkpointer, int]],
+                            read: Callable[[Checkpointer, int], _T], set_aside: bool,
+                            warn: Callable[[str], None] = logging.warning
+                            ) -> Tuple[Checkpointer, int, _T]:
+    """``(checkpointer, step, read(checkpointer, step))`` of the first candidate (newest first,
+    ``resume_candidates``) that ``read`` gets without a CheckpointError. When newer ones were unreadable,
+    ``warn`` says which, why, which one the run continues from and which updates are lost (redone), and
+    with ``set_aside`` they are renamed ``<step>.unreadable``. CheckpointError if none is readable;
+    a CheckpointMismatchError (a readable checkpoint of another setup) is raised at once."""
+    failures = []
+    for checkpointer, step in candidates:
+        try:
+            value = read(checkpointer, step)
+        except CheckpointError as e:
+            failures.append((checkpointer, step, e))
+            continue
+        if failures:
+            newest = max(s for _, s, _ in failures)
+            lost = ("no update is lost" if newest == step else f"the work of update {newest} is lost and done again"
+                    if newest == step + 1 else f"the work of updates {step + 1}-{newest} is lost and done again")
+            warn(f"unreadable checkpoint(s) skipped: {'; '.join(str(e) for _, _, e in failures)}. Resuming "
+                 f"from {os.path.join(checkpointer.directory, str(step))} (update {step}) instead: {lost}")
+            if set_aside:
+                for c, s, _ in failures:
+                    c.set_aside(s)
+        return checkpointer, step, value
+    raise CheckpointError("no readable checkpoint: " + "; ".join(str(e) for _, _, e in failures))
 
 
 def _norm(x: Any) -> Any:

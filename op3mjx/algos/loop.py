@@ -96,6 +96,10 @@ ALGORITHM_SPECS: Dict[str, base.Algorithm] = {
 }
 
 
+class NonFiniteTrainingError(RuntimeError):
+    """Training diverged: a loss, metric or parameter became NaN or infinite (nothing of it is saved)."""
+
+
 @flax.struct.dataclass
 class TrainState:
     """Learner state (replicated over devices)."""
@@ -510,10 +514,11 @@ def _reset_envs(pmapped_reset, key, num_envs: int, ndev: int) -> State:
 
 def _restore_or_fresh(checkpointer, portable, resume: bool, ts_host, env_host, meta,
                       reset_envs: Callable[[int], Any]):
-    """The latest checkpoint if any (validated), else the fresh state.
+    """The newest readable checkpoint if any (validated), else the fresh state.
 
     Full checkpoints win ties; a further portable one (``portable`` may be None) gives the learner
-    state with ``reset_envs(update_step)`` as the env state (module docstring)."""
+    state with ``reset_envs(update_step)`` as the env state (module docstring). Unreadable newer ones
+    are skipped with a warning and set aside (``checkpoint.restore_newest_readable``)."""
     latest = checkpointer.latest_step()
     latest_portable = None if portable is None else portable.latest_step()
     if latest is None and latest_portable is None:
@@ -527,16 +532,18 @@ def _restore_or_fresh(checkpointer, portable, resume: bool, ts_host, env_host, m
             f"checkpoint_dir {where.directory} already holds checkpoints "
             f"(latest update {latest if latest is not None else latest_portable}); "
             "pass resume=True to continue or use a new directory")
-    if latest is not None and (latest_portable is None or latest >= latest_portable):
-        restored, _ = checkpointer.restore(
-            latest, {"train_state": ts_host, "env_state": env_host}, meta)
-        ts_host, env_host = restored["train_state"], restored["env_state"]
-        source = checkpointer.directory
-    else:
-        latest = latest_portable
-        restored, _ = portable.restore(latest, {"train_state": ts_host}, meta)
-        ts_host, env_host = restored["train_state"], reset_envs(latest)
-        source = portable.directory
+
+    def read(c, step):  # (train state, env state; None from a portable checkpoint)
+        if c is checkpointer:
+            restored, _ = c.restore(step, {"train_state": ts_host, "env_state": env_host}, meta)
+            return restored["train_state"], restored["env_state"]
+        return c.restore(step, {"train_state": ts_host}, meta)[0]["train_state"], None
+
+    source, latest, (ts_host, env_host) = ckpt_lib.restore_newest_readable(
+        ckpt_lib.resume_candidates(checkpointer, portable), read, set_aside=True)
+    source = source.directory
+    if env_host is None:
+        env_host = reset_envs(latest)
         logging.warning("resuming from the portable checkpoint %s at update %d: the learner state is "
                         "exact, the envs start new episodes", source, latest)
     if int(ts_host.update_step) != latest:
@@ -572,6 +579,20 @@ def _chunk_metrics(msum, ssum, n: int, dt: float, steps_per_update: int,
                 "training/sps": n * steps_per_update / dt,
                 "training/walltime": walltime})
     return out
+
+
+def _nonfinite_parts(ts: TrainState, msum: Dict[str, Any]) -> list:
+    """Names of what is not finite after a chunk: the algorithm's metrics (losses, KL, ...) summed over
+    the chunk, and the parameters ('policy params: 12 of 3000 values')."""
+    bad = [k for k, v in msum.items() if not np.all(np.isfinite(np.asarray(v)))]
+    for name, tree in (("policy params", ts.params.policy), ("value params", ts.params.value),
+                       ("observation normaliser", ts.normalizer_params)):
+        leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)
+                  if np.issubdtype(np.asarray(x).dtype, np.floating)]
+        count = sum(int(np.sum(~np.isfinite(x))) for x in leaves)
+        if count:
+            bad.append(f"{name}: {count} of {sum(x.size for x in leaves)} values")
+    return bad
 
 
 def _host_loop(step_fn, devices, ts_host, env_host, total_updates: int,
@@ -618,6 +639,15 @@ def _host_loop(step_fn, devices, ts_host, env_host, total_updates: int,
         ts_host = devices_lib.unreplicate(ts_dev)
         if int(ts_host.update_step) != current:  # cheap invariant
             raise RuntimeError(f"update_step {int(ts_host.update_step)} != {current}")
+        nonfinite = _nonfinite_parts(ts_host, msum)
+        if nonfinite:  # before any report or checkpoint: the last checkpoint stays the last good state
+            kept = None if checkpointer is None else checkpointer.latest_step()
+            raise NonFiniteTrainingError(
+                (f"training diverged in update {current}" if n == 1 else
+                 f"training diverged in updates {current - n + 1}-{current}")
+                + f" (of {total_updates}): not finite: {'; '.join(nonfinite)}. Nothing of it is saved; "
+                + ("no checkpoint was written before it" if kept is None else f"the last checkpoint, update {kept}, is kept")
+                + " (a smaller learning rate or reward scale may help)")
         metrics = _chunk_metrics(msum, ssum, n, dt, steps_per_update, walltime)
         params_host = _inference_params(ts_host)
         if evaluator is not None and current in eval_points:
