@@ -51,6 +51,7 @@ def _existing_report(out: Path, resume: bool, overwrite: bool) -> dict | None:
 
 def build_parser() -> argparse.ArgumentParser:
     from op3mjx import robustness, scenarios
+    from op3mjx.typed_config import finite_floats
     p = argparse.ArgumentParser(prog="python -m experiments.robustness", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("subject", help="exported policy folder or finished op3mjx.train run dir")
@@ -60,8 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--heldout", type=int, default=robustness.HELDOUT_PERMUTATIONS,
                    help="permutations of the training platform heights (0: no held-out terrains)")
-    p.add_argument("--scales", default=",".join(f"{s:g}" for s in robustness.HELDOUT_SCALES),
-                   help="height scales of the held-out terrains, comma separated")
+    p.add_argument("--scales", type=finite_floats, default=tuple(robustness.HELDOUT_SCALES),
+                   help="height scales (>= 0) of the held-out terrains, comma separated "
+                        f"(default {','.join(f'{s:g}' for s in robustness.HELDOUT_SCALES)})")
     p.add_argument("--backend", choices=robustness.BACKENDS, default="mjx")
     p.add_argument("--out", default=None, help="output folder")
     again = p.add_mutually_exclusive_group()
@@ -89,7 +91,9 @@ def main(argv: list[str] | None = None) -> int:
         names = _split(args.scenarios) or list(scenarios.SCENARIOS)
         for name in names:
             scenarios.get_scenario(name)
-        scales = [float(s) for s in args.scales.split(",") if s]
+        scales = list(args.scales)
+        if any(s < 0 for s in scales):
+            raise ValueError(f"--scales must be >= 0 (platform height factors), got {','.join(f'{s:g}' for s in scales)}")
         subject = robustness.load_subject(args.subject)
         randomization = (None if args.randomize is None
                          else evaluate.randomization_with(subject.trained_randomization, args.randomize))

@@ -26,7 +26,10 @@ start episode i at the same x offset (uniform in +-start_x_noise, drawn from the
 distance, return, length, acc std x/y/z, reward terms) plus per-episode outcomes; with --json one
 JSON object on the last line. --video renders the first episode offscreen (tracking camera, with the
 current gait parameters overlaid), always in native MuJoCo (with --backend mjx the video episode is
-a native replay of episode 0, marked "video_backend": "mujoco").
+a native replay of episode 0, marked "video_backend": "mujoco"); its path is checked before any episode
+runs, and the file is written after the results are printed. An episode whose policy action is NaN or
+infinite ends there as a failure, flagged `nonfinite_action` (per episode; `mean_nonfinite_action` in the
+summary) with a warning: the runtime and the env would otherwise replace it by 0, the default gait's walk.
 
 Two departures from that, to see what training sees: --stochastic (mjx) samples each action from the
 policy's tanh-normal distribution (as exploration does) instead of tanh(loc); --randomize (both backends)
@@ -47,6 +50,7 @@ import math
 import sys
 import time
 import typing
+from pathlib import Path
 from typing import Callable, Sequence
 
 import jax
@@ -54,7 +58,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from op3mjx import deploy, gait, preprocess, scenarios, scene
+from op3mjx import deploy, gait, preprocess, run_io, scenarios, scene
 from op3mjx.env import ACC_SENSOR, REWARD_TERMS, WINDOW, EnvConfig, OP3Env
 from op3mjx.export import env_config_from_dict
 from op3mjx.randomize import RandomizationConfig
@@ -62,6 +66,7 @@ from op3mjx.rollout import EvalResult, evaluate as mjx_evaluate
 
 BACKENDS = ("mujoco", "mjx")
 _UNITS = {"m": (1e3, "mm"), "rad": (180.0 / math.pi, "deg")}
+NONFINITE_ACTION = "nonfinite_action"  # EvalResult.extra: 1 for an episode ended by a NaN or infinite action
 
 
 # ----- configuration -----
@@ -185,6 +190,7 @@ class _Episode:
     fell: bool = False
     timeout: bool = False
     nonfinite: bool = False
+    nonfinite_action: bool = False  # the policy's action was NaN/inf: the episode ended there, a failure
     distance: float = 0.0
     length: int = 0
     terms: dict = dataclasses.field(default_factory=lambda: {k: 0.0 for k in REWARD_TERMS})
@@ -240,6 +246,9 @@ def run_episode(policy: deploy.Policy, model: mujoco.MjModel, config: EnvConfig,
         swing = 1.0 if phase < 0.5 * period else -1.0
         command = policy.act(window if sense is None else sense(window), current_gait=command, swing_flag=swing,
                              gait_step=step if policy.observes_gait_step else None)
+        if not np.isfinite(policy.action(command.observation)).all():  # act zeroes it: the default gait's walk
+            ep.nonfinite_action = True
+            break
         if on_step is not None:
             on_step(step, command, data)
         times = np.mod(phase + np.arange(WINDOW, dtype=np.float32) * dt, period)
@@ -362,7 +371,8 @@ def _to_eval_result(episodes: list[_Episode]) -> EvalResult:
         fell=np.array([e.fell for e in episodes]), nonfinite=np.array([e.nonfinite for e in episodes]),
         distance=np.array([e.distance for e in episodes]), length=np.array([float(e.length) for e in episodes]),
         acc_std=np.sqrt(np.maximum(mean_sq - mean ** 2, 0.0)),
-        terms={k: np.array([e.terms[k] for e in episodes]) for k in REWARD_TERMS}, records=records)
+        terms={k: np.array([e.terms[k] for e in episodes]) for k in REWARD_TERMS}, records=records,
+        extra={NONFINITE_ACTION: np.array([float(e.nonfinite_action) for e in episodes])})
 
 
 def _overlay_updater(recorder, policy: deploy.Policy, config: EnvConfig, num_steps: int | None):
@@ -410,6 +420,22 @@ def randomization_with(stored: RandomizationConfig | None, overrides: Sequence[s
     return dataclasses.replace(base, **changes)
 
 
+class ActionCheckedEnv(OP3Env):
+    """`OP3Env` that ends an episode at a NaN or infinite action, as a failure (not a success), counted in
+    the metric NONFINITE_ACTION; `OP3Env` itself walks on with such an action zeroed: the default gait."""
+
+    @property
+    def metric_names(self) -> tuple[str, ...]:
+        return super().metric_names + (NONFINITE_ACTION,)
+
+    def step(self, state, action):
+        bad = ~jnp.all(jnp.isfinite(action))
+        nxt = super().step(state, action)
+        return nxt.replace(done=jnp.where(bad, 1.0, nxt.done), metrics={
+            **nxt.metrics, "success": jnp.where(bad, 0.0, nxt.metrics["success"]),
+            NONFINITE_ACTION: bad.astype(jnp.float32)})
+
+
 def evaluate_mjx(policy: deploy.Policy, terrain: str, episodes: int = 1, seed: int = 0,
                  num_steps: int | None = None, config: EnvConfig | None = None,
                  record_episodes: int = 0, stochastic: bool = False,
@@ -421,7 +447,7 @@ def evaluate_mjx(policy: deploy.Policy, terrain: str, episodes: int = 1, seed: i
     if randomization is not None:
         config = dataclasses.replace(config, randomization=randomization)
     check_matches_env(policy, config)
-    env = OP3Env(config)
+    env = ActionCheckedEnv(config)
     if env.observation_size != policy.obs_size:
         raise ValueError(f"env observation size {env.observation_size} != policy's {policy.obs_size}")
     from op3mjx import brax_env  # the model randomiser of the env's config, as training builds it
@@ -448,7 +474,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--randomize", nargs="*", default=None, metavar="FIELD=VALUE",
                         help="each episode in its own randomised robot (the policy's training ranges, or "
                              "op3mjx.randomize's defaults; FIELD=VALUE changes one, e.g. platform_height_scale=0.5,1.5)")
-    parser.add_argument("--video", default=None, help="render the first episode to this .mp4 / .gif")
+    parser.add_argument("--video", default=None, help="render the first episode to this .mp4 / .gif (after the "
+                                                       "results are printed)")
     parser.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     args = parser.parse_args(argv)
     started = time.time()
@@ -461,6 +488,10 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--stochastic needs --backend mjx")
         if args.video and args.backend == "mjx" and args.randomize is not None:
             raise ValueError("--video films a native replay: with --randomize use --backend mujoco to film its episode 0")
+        if args.video and Path(args.video).suffix.lower() not in (".mp4", ".gif"):
+            raise ValueError(f"--video {args.video}: the file name must end in .mp4 or .gif")
+        if args.video:
+            run_io.check_writable_file(args.video, "--video")
         policy = deploy.Policy.load(args.policy_dir)
         config = env_config_for(policy, args.terrain, args.scenario)
         randomization = None if args.randomize is None else training_randomization(policy, args.randomize)
@@ -474,11 +505,6 @@ def main(argv: list[str] | None = None) -> int:
         else:
             result = evaluate_mjx(policy, config.terrain, args.episodes, args.seed, args.steps, config,
                                   stochastic=args.stochastic, randomization=randomization)
-            if recorder is not None:  # native replay of episode 0 (same start offset)
-                evaluate_mujoco(policy, config.terrain, 1, args.seed, args.steps, recorder, config,
-                                offsets=start_offsets(config, args.episodes, args.seed)[:1])
-        if recorder is not None:
-            recorder.save(args.video)
     except (ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -490,16 +516,31 @@ def main(argv: list[str] | None = None) -> int:
                "start_x_m": [float(x) for x in start_offsets(config, args.episodes, args.seed)],
                "success": [bool(v) for v in result.success], "fell": [bool(v) for v in result.fell],
                "nonfinite": [bool(v) for v in result.nonfinite],
+               NONFINITE_ACTION: [bool(v) for v in result.extra[NONFINITE_ACTION]],
                "distance_m": [float(v) for v in result.distance],
                "length_steps": [int(v) for v in result.length],
                "return": [float(v) for v in result.returns]},
            "video": args.video, "video_backend": "mujoco" if args.video else None,
            "wall_s": round(time.time() - started, 2)}
+    bad = sum(out["per_episode"][NONFINITE_ACTION])
+    if bad:
+        print(f"warning: the policy's actions were NaN or infinite in {bad} of {args.episodes} episodes: each "
+              "ended there as a failure (not a walk)", file=sys.stderr)
     if args.json:
         print(json.dumps(out))
     else:
         for key, value in out.items():
             print(f"{key:22s} {value}")
+    if recorder is None:
+        return 0
+    try:  # after the results: a failed render or write loses only the video
+        if args.backend == "mjx":  # native replay of episode 0 (same start offset)
+            evaluate_mujoco(policy, config.terrain, 1, args.seed, args.steps, recorder, config,
+                            offsets=start_offsets(config, args.episodes, args.seed)[:1])
+        recorder.save(args.video)
+    except (OSError, RuntimeError, ValueError) as err:
+        print(f"error: the video {args.video} was not written: {err}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -1,6 +1,6 @@
 """Export a trained policy to a self-describing folder that the NumPy runtime (`op3mjx.deploy`) loads.
 
-    python -m op3mjx.export RUN_DIR --out POLICY_DIR [--no-onnx]
+    python -m op3mjx.export RUN_DIR --out POLICY_DIR [--no-onnx] [--overwrite]
 
     from op3mjx.export import export_policy
     export_policy(params, env_config, "POLICY_DIR", hidden_sizes=(32, 32, 32, 32), algo="ppo")
@@ -8,7 +8,11 @@
 POLICY_DIR gets `policy.json` (schema: `op3mjx.deploy` module docstring) and `weights.npz` (the MLP's
 kernels/biases `hidden_<i>/kernel`, `hidden_<i>/bias` and the normaliser's `normalizer/mean`,
 `normalizer/std`, float32), plus `policy.onnx` (normaliser + MLP + tanh(loc); input `observation`
-(N, obs_size) float32, output `action` (N, 6)) when the `onnx` package is importable.
+(N, obs_size) float32, output `action` (N, 6)) when the `onnx` package is importable. The folder is
+written whole or not at all (filled under a temporary name beside it, then renamed into place), and only
+where nothing is: POLICY_DIR must not exist or be empty, unless `overwrite` (`--overwrite`) replaces an
+earlier export there (never a folder that is not one, such as a training run dir). Params with NaN or
+infinite values are refused.
 
 `params` is brax's PPO layout `(normalizer_params, policy_params[, value_params])`: a brax
 `running_statistics` state (mean, std, count) or None, and the flax params of brax's policy MLP
@@ -335,16 +339,50 @@ def _write_onnx(path: Path, layers, normalizer, activation: str, action_size: in
             "computes": "(observation - mean) / std -> MLP -> tanh(loc); observation built as in 'observation'"}
 
 
+def check_out_dir(out_dir: str | Path, overwrite: bool = False) -> Path:
+    """`out_dir` as a Path if an export may be written there: a missing or empty folder, or with `overwrite`
+    a folder holding an earlier op3mjx export; ValueError (one line) otherwise."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file, not a folder")
+    if not out.is_dir() or not any(out.iterdir()):
+        return out
+    existing = out / deploy.POLICY_FILE
+    try:
+        ours = json.loads(existing.read_text()).get("format") == deploy.FORMAT
+    except (OSError, ValueError, AttributeError):
+        ours = False
+    if not ours:
+        raise ValueError(f"{out} is not empty and is not an op3mjx policy export (a training run dir?); "
+                         "choose another output folder")
+    if not overwrite:
+        raise ValueError(f"{out} already holds an exported policy; pass --overwrite (overwrite=True) to replace "
+                         "it, or choose another output folder")
+    return out
+
+
 def export_policy(params, env_config: EnvConfig, out_dir: str | Path, hidden_sizes: Sequence[int] | None = None,
                   algo: str = "ppo", activation: str = DEFAULT_ACTIVATION, normalize_observations: bool = True,
-                  onnx: bool = True, provenance: Mapping[str, Any] | None = None) -> Path:
-    """Writes POLICY_DIR = out_dir (policy.json, weights.npz[, policy.onnx]); returns its path.
+                  onnx: bool = True, provenance: Mapping[str, Any] | None = None, overwrite: bool = False) -> Path:
+    """Writes POLICY_DIR = out_dir (policy.json, weights.npz[, policy.onnx]) atomically; returns its path.
 
     params: (normalizer_params, policy_params, ...) as brax PPO returns/saves them. hidden_sizes: the
     policy MLP's hidden layer sizes, checked against the params (None: read from them). activation:
     the MLP's hidden activation name (brax default swish). normalize_observations=False exports an
-    identity normaliser (a run trained without one).
+    identity normaliser (a run trained without one). overwrite: replace an earlier export in out_dir
+    (`check_out_dir`).
     """
+    out = check_out_dir(out_dir, overwrite)
+    with run_io.atomic_folder(out, replace=overwrite) as tmp:
+        _write_policy_folder(tmp, params, env_config, hidden_sizes, algo, activation, normalize_observations,
+                             onnx, provenance)
+    return out
+
+
+def _write_policy_folder(out: Path, params, env_config: EnvConfig, hidden_sizes: Sequence[int] | None, algo: str,
+                         activation: str, normalize_observations: bool, onnx: bool,
+                         provenance: Mapping[str, Any] | None) -> None:
+    """policy.json, weights.npz[, policy.onnx] of `export_policy`'s arguments, written into the empty folder `out`."""
     if activation not in deploy.ACTIVATIONS:
         raise ValueError(f"activation {activation!r} is not one of {sorted(deploy.ACTIVATIONS)}")
     if not isinstance(params, (tuple, list)) or len(params) < 2:
@@ -362,35 +400,22 @@ def export_policy(params, env_config: EnvConfig, out_dir: str | Path, hidden_siz
         raise ValueError(f"the policy's output size {layers[-1][0].shape[1]} is not 2 x {action_size} "
                          "(tanh-normal loc and scale)")
     normalizer = normalizer_arrays(params[0], obs_size) if normalize_observations else None
-
-    out = Path(out_dir)
-    existing = out / deploy.POLICY_FILE
-    if existing.is_file():  # never overwrite someone else's policy.json (e.g. an op3mjx.train run dir's)
-        try:
-            foreign = json.loads(existing.read_text()).get("format") != deploy.FORMAT
-        except (ValueError, AttributeError):
-            foreign = True
-        if foreign:
-            raise ValueError(f"{existing} exists and is not an op3mjx policy export (a training run dir?); "
-                             "choose another output folder")
-    out.mkdir(parents=True, exist_ok=True)
     arrays = {}
     for i, (kernel, bias) in enumerate(layers):
         arrays[f"hidden_{i}/kernel"], arrays[f"hidden_{i}/bias"] = kernel, bias
     if normalizer is not None:
         arrays["normalizer/mean"], arrays["normalizer/std"] = normalizer[0], normalizer[1]
+    nonfinite = sum(int(np.sum(~np.isfinite(a))) for a in arrays.values())
+    if nonfinite:
+        raise ValueError(f"the params hold {nonfinite} NaN or infinite values (a diverged run?); nothing exported")
     weights_path = out / deploy.WEIGHTS_FILE
     with open(weights_path, "wb") as f:
         np.savez(f, **arrays)
     sha = hashlib.sha256(weights_path.read_bytes()).hexdigest()
     spec = build_spec(env_config, layers, normalizer, activation, algo, sha, provenance)
-    onnx_path = out / deploy.ONNX_FILE
-    if onnx_path.exists():
-        onnx_path.unlink()
     if onnx:
-        spec["onnx"] = _write_onnx(onnx_path, layers, normalizer, activation, action_size)
+        spec["onnx"] = _write_onnx(out / deploy.ONNX_FILE, layers, normalizer, activation, action_size)
     run_io.write_json(out / deploy.POLICY_FILE, spec)
-    return out
 
 
 # ----- run dirs -----
@@ -469,29 +494,32 @@ def load_run(run_dir: str | Path) -> RunContents:
                        normalize_observations=bool(normalize))
 
 
-def export_run(run_dir: str | Path, out_dir: str | Path, onnx: bool = True, check_tolerance: float = 1e-4) -> Path:
+def export_run(run_dir: str | Path, out_dir: str | Path, onnx: bool = True, check_tolerance: float = 1e-4,
+               overwrite: bool = False) -> Path:
     """`export_policy` for a training run folder. If the run has `policy_check.npz` (observations and the
     trained policy's deterministic actions, written by op3mjx.train), the exported NumPy policy must
-    reproduce those actions within `check_tolerance`; the result is recorded in the provenance."""
+    reproduce those actions within `check_tolerance` before the folder lands; the result is recorded in
+    the provenance."""
     run_dir = Path(run_dir)
+    out = check_out_dir(out_dir, overwrite)  # before reading the run: a bad --out fails at once
     run = load_run(run_dir)
     provenance = {"source": "run_dir", "run_dir": str(run_dir.resolve()), **{f"run_{k}": v for k, v in run.extra.items()}}
-    out = export_policy(run.params, run.env_config, out_dir, hidden_sizes=run.hidden_sizes, algo=run.algo,
-                        activation=run.activation, normalize_observations=run.normalize_observations,
-                        onnx=onnx, provenance=provenance)
-    check_path = run_dir / "policy_check.npz"
-    if check_path.is_file():
-        with np.load(check_path) as npz:
-            obs, actions = np.asarray(npz["obs"]), np.asarray(npz["actions"])
-        diff = float(np.max(np.abs(deploy.Policy.load(out).action(obs) - actions)))
-        if not diff <= check_tolerance:
-            raise ValueError(f"the exported policy does not reproduce {check_path}: max |action diff| = {diff:.3g} "
-                             f"> {check_tolerance}")
-        spec_path = out / deploy.POLICY_FILE
-        spec = json.loads(spec_path.read_text())
-        spec["provenance"]["reload_check"] = {"file": check_path.name, "observations": int(len(obs)),
-                                              "max_abs_action_diff": diff}
-        run_io.write_json(spec_path, spec)
+    with run_io.atomic_folder(out, replace=overwrite) as tmp:
+        _write_policy_folder(tmp, run.params, run.env_config, run.hidden_sizes, run.algo, run.activation,
+                             run.normalize_observations, onnx, provenance)
+        check_path = run_dir / "policy_check.npz"
+        if check_path.is_file():
+            with np.load(check_path) as npz:
+                obs, actions = np.asarray(npz["obs"]), np.asarray(npz["actions"])
+            diff = float(np.max(np.abs(deploy.Policy.load(tmp).action(obs) - actions)))
+            if not diff <= check_tolerance:
+                raise ValueError(f"the exported policy does not reproduce {check_path}: max |action diff| = "
+                                 f"{diff:.3g} > {check_tolerance}; nothing exported")
+            spec_path = tmp / deploy.POLICY_FILE
+            spec = json.loads(spec_path.read_text())
+            spec["provenance"]["reload_check"] = {"file": check_path.name, "observations": int(len(obs)),
+                                                  "max_abs_action_diff": diff}
+            run_io.write_json(spec_path, spec)
     return out
 
 
@@ -500,9 +528,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("run_dir", help="training run folder")
     parser.add_argument("--out", required=True, help="policy folder to write")
     parser.add_argument("--no-onnx", action="store_true", help="skip policy.onnx even if onnx is installed")
+    parser.add_argument("--overwrite", action="store_true", help="replace an earlier export in --out")
     args = parser.parse_args(argv)
     try:
-        out = export_run(args.run_dir, args.out, onnx=not args.no_onnx)
+        out = export_run(args.run_dir, args.out, onnx=not args.no_onnx, overwrite=args.overwrite)
         policy = deploy.Policy.load(out)  # proves the folder loads
     except (ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)

@@ -112,12 +112,14 @@ def atomic_folder(path: str | os.PathLike, replace: bool = False) -> Iterator[Pa
     an exception it becomes `path` by a rename, else it is deleted, so `path` is either untouched or
     complete. `path` must not exist, be an empty folder, or (with `replace`) be a folder that the new one
     replaces (moved aside first, deleted after the rename). ValueError if `path` is a file or a non-empty
-    folder without `replace`. A temporary folder of a killed writer (dead PID) is removed."""
+    folder without `replace`. Parent folders are made, and removed again if the block fails. A temporary
+    folder of a killed writer (dead PID) is removed."""
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise ValueError(f"{path} exists and is not a folder")
     if path.is_dir() and any(path.iterdir()) and not replace:
         raise ValueError(f"{path} is not empty")
+    made = [p for p in reversed(path.parents) if not p.exists()]  # outermost first
     path.parent.mkdir(parents=True, exist_ok=True)
     for stale in path.parent.glob(f".{path.name}.tmp.*"):
         m = _TMP_NAME.match(stale.name)
@@ -128,15 +130,24 @@ def atomic_folder(path: str | os.PathLike, replace: bool = False) -> Iterator[Pa
     tmp.mkdir()
     try:
         yield tmp
-        old = None
-        if path.is_dir() and any(path.iterdir()):
-            old = path.with_name(f".{path.name}.old.{os.getpid()}")
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        for folder in reversed(made):
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+        raise
+    old = path.with_name(f".{path.name}.old.{os.getpid()}") if path.is_dir() and any(path.iterdir()) else None
+    try:
+        if old is not None:
             os.replace(path, old)
         os.replace(tmp, path)  # onto a missing path or an empty folder: atomic
-        if old is not None:
-            shutil.rmtree(old)
-    finally:
+    except OSError:
+        if old is not None and old.exists() and not path.exists():
+            os.replace(old, path)
         shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if old is not None:
+        shutil.rmtree(old)
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:

@@ -19,7 +19,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from op3mjx import gait, scene
+from op3mjx import gait, run_io, scene
+from op3mjx.typed_config import finite_float
 
 FALL_HEIGHT = 0.15     # m, trunk origin above the ground below it, under which the robot has fallen
 FALL_TILT_DEG = 45.0   # deg, trunk tilt from vertical beyond which the robot has fallen
@@ -136,17 +137,32 @@ def walk(terrain: str | scene.TerrainConfig = "flat", seconds: float = 10.0, ste
     )
 
 
+def check_start_x(terrain: scene.TerrainConfig, start_x: float) -> None:
+    """ValueError unless the trunk starts on the course's start floor: within `terrain.gap` (m) behind x = 0
+    and before the first platform's near edge (the finish line on the flat floor)."""
+    end = terrain.platform_edges[0] if terrain.platform_heights else terrain.finish_x
+    if not -terrain.gap <= start_x < end:
+        raise ValueError(f"--start-x {start_x:g} m is off the course's start: the {terrain.name} course starts "
+                         f"in [{-terrain.gap:g}, {end:g}) m")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--terrain", default="flat", help=f"one of: {', '.join(scene.TERRAIN_PRESETS)}")
-    parser.add_argument("--seconds", type=float, default=10.0)
-    parser.add_argument("--step-length", type=float, default=0.03, help="x_move (m), the ROBOTIS step size")
-    parser.add_argument("--start-x", type=float, default=0.0, help="start offset along the course (m)")
+    parser.add_argument("--seconds", type=finite_float, default=10.0)
+    parser.add_argument("--step-length", type=finite_float, default=0.03, help="x_move (m), the ROBOTIS step size")
+    parser.add_argument("--start-x", type=finite_float, default=0.0,
+                        help="start offset along the course (m), on the start floor before the first platform")
     parser.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     parser.add_argument("--video", default=None, help="save an offscreen-rendered MP4 here")
     args = parser.parse_args(argv)
     try:
         terrain = scene.get_terrain(args.terrain)
+        check_start_x(terrain, args.start_x)
+        if args.seconds <= 0:
+            raise ValueError(f"--seconds must be > 0, got {args.seconds:g}")
+        if args.video:
+            run_io.check_writable_file(args.video, "--video")
         recorder = None
         if args.video:
             from op3mjx import video

@@ -231,7 +231,7 @@ BAD_INPUT = [
     (["--algo", "trpo", "--set", "vf_minibatches=3"], r"vf_minibatches=3"),
     (["--algo", "a2c", "--set", "rms_decay=2"], r"rms_decay must be in \[0, 1\]"),
     (["--time-budget", "0"], r"--time-budget.*positive"),
-    (["--time-budget", "nan"], r"--time-budget.*positive"),
+    (["--time-budget", "nan"], r"--time-budget: expected a finite number"),
     (["--algo", "ppo_brax", "--time-budget", "60"], r"--time-budget needs one of our training loops"),
     (["--algo", "ppo_brax", "--num-envs", "6"], r"num_envs=6 must be divisible by num_minibatches=4"),
     (["--algo", "ppo_brax", "--set", "batch_size=1", "--set", "num_minibatches=2"], r"batch_size x num_minibatches"),
@@ -385,11 +385,11 @@ def test_ppo_brax_cannot_resume_an_unfinished_run(tmp_path, capsys, nothing_buil
 def test_corrupt_or_foreign_checkpoint_metadata(tiny_run, tmp_path, capsys, nothing_built):
     bad = tmp_path / "bad"
     shutil.copytree(tiny_run, bad)
-    for f in (bad / "checkpoints" / str(UPDATES) / "meta").rglob("*"):
+    for f in bad.glob("checkpoints*/*/meta/*"):  # every checkpoint: a resume falls back past one unreadable
         if f.is_file():
             f.write_bytes(b"\x00garbage")
     rc, err = _main(TINY + ["--out", bad, "--resume", "--timesteps", TIMESTEPS + PER_UPDATE], capsys)
-    assert rc == 2 and "unreadable" in err and str(UPDATES) in err, err
+    assert rc == 2 and "no readable checkpoint" in err and "unreadable" in err and str(UPDATES) in err, err
     # checkpoints of a ppo run (no config.json) resumed as a2c
     foreign = tmp_path / "foreign"
     shutil.copytree(tiny_run / "checkpoints", foreign / "checkpoints")
@@ -398,10 +398,10 @@ def test_corrupt_or_foreign_checkpoint_metadata(tiny_run, tmp_path, capsys, noth
 
 
 def test_corrupt_checkpoint_state_is_a_clear_error(tiny_run, tmp_path, capsys):
-    """Goes through the real loop: env built, reset compiled (from the cache), restore fails."""
+    """Every checkpoint's arrays truncated (one alone is skipped: tests/test_fail_loud.py)."""
     bad = tmp_path / "bad"
     shutil.copytree(tiny_run, bad)
-    for f in (bad / "checkpoints" / str(UPDATES) / "state").rglob("*"):
+    for f in bad.glob("checkpoints*/*/state/**/*"):
         if f.is_file() and f.name not in ("_METADATA", "commit_success.txt"):
             with open(f, "r+b") as fh:
                 fh.truncate(3)
@@ -412,7 +412,7 @@ def test_corrupt_checkpoint_state_is_a_clear_error(tiny_run, tmp_path, capsys):
     except SystemExit as e:
         rc = e.code
     err = capsys.readouterr().err
-    assert rc == 2 and "corrupt or unreadable" in err, err
+    assert rc == 2 and "no readable checkpoint" in err and "corrupt or unreadable" in err, err
     print(f"corrupt-state error after {time.time() - t0:.1f} s")
 
 
