@@ -19,8 +19,8 @@ import json
 import math
 import os
 import re
-from pathlib import Path
 import shutil
+from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
@@ -86,9 +86,9 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
 
 
 def check_writable_file(path: str | os.PathLike, what: str) -> Path:
-    """`path` as a Path if a file can be written there (its parent folders may be missing: they are made);
-    ValueError naming `what` (e.g. "--video") if `path` is a folder, lies under a file, or its nearest
-    existing folder is not writable. Nothing is created."""
+    """`path` as a Path if a file can be written there (missing parent folders are fine: its writer makes
+    them); ValueError naming `what` (e.g. "--video") if `path` is a folder, lies under a file, or its
+    nearest existing folder is not writable. Nothing is created."""
     path = Path(path)
     if path.is_dir():
         raise ValueError(f"{what} {path} is a folder, not a file path")

@@ -201,7 +201,6 @@ class Checkpointer:
             leaves.append(x)
         return jax.tree_util.tree_unflatten(treedef, leaves), meta
 
-
     def _read_state(self, step: int, abstract: Dict[str, np.ndarray]) -> Dict[str, Any]:
         """The arrays of ``step`` restored into ``abstract``'s shapes and dtypes; CheckpointError if unreadable."""
         try:
@@ -259,8 +258,12 @@ def restore_newest_readable(candidates: Sequence[Tuple[Checkpointer, int]],
             continue
         if failures:
             newest = max(s for _, s, _ in failures)
-            lost = ("no update is lost" if newest == step else f"the work of update {newest} is lost and done again"
-                    if newest == step + 1 else f"the work of updates {step + 1}-{newest} is lost and done again")
+            if newest == step:  # a portable checkpoint of the same update
+                lost = "no update is lost"
+            elif newest == step + 1:
+                lost = f"the work of update {newest} is lost and done again"
+            else:
+                lost = f"the work of updates {step + 1}-{newest} is lost and done again"
             warn(f"unreadable checkpoint(s) skipped: {'; '.join(str(e) for _, _, e in failures)}. Resuming "
                  f"from {os.path.join(checkpointer.directory, str(step))} (update {step}) instead: {lost}")
             if set_aside:
