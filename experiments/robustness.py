@@ -93,7 +93,8 @@ def main(argv: list[str] | None = None) -> int:
             scenarios.get_scenario(name)
         scales = list(args.scales)
         if any(s < 0 for s in scales):
-            raise ValueError(f"--scales must be >= 0 (platform height factors), got {','.join(f'{s:g}' for s in scales)}")
+            raise ValueError("--scales must be >= 0 (platform height factors), got "
+                             + ",".join(f"{s:g}" for s in scales))
         subject = robustness.load_subject(args.subject)
         randomization = (None if args.randomize is None
                          else evaluate.randomization_with(subject.trained_randomization, args.randomize))

@@ -10,8 +10,10 @@ tiny OP3 setup of tests/test_train_cli.py (4 envs, 8 updates of 8 env steps) in-
 
 import dataclasses
 import json
+import logging
 import re
 import shutil
+import sys
 import time
 from pathlib import Path
 
@@ -25,7 +27,7 @@ from brax.training.agents.ppo import networks as ppo_networks
 from experiments import robustness as robustness_cli
 from op3mjx import env as env_lib
 from op3mjx import deploy, evaluate, export, gait, networks, robustness, run_io, scene, train, video, walk
-from op3mjx.algos import loop
+from op3mjx.algos import checkpoint, loop
 from op3mjx.randomize import RandomizationConfig
 from op3mjx.run_config import RunConfig, validate
 from op3mjx.typed_config import RunConfigError, field_keys, type_name
@@ -113,7 +115,8 @@ def test_the_listing_covers_every_kind_of_float_setting():
 
 
 @pytest.mark.parametrize("bad", NONFINITE)
-@pytest.mark.parametrize("extra,key,hint", SET_CASES, ids=[f"{e[1] if len(e) > 1 else e[0]}:{k}" for e, k, _ in SET_CASES])
+@pytest.mark.parametrize("extra,key,hint", SET_CASES, ids=[f"{'/'.join(e[1::2]) or 'randomize'}:{k}"
+                                                           for e, k, _ in SET_CASES])
 def test_nonfinite_set_value_is_rejected_before_anything_is_built(extra, key, hint, bad, tmp_path, capsys,
                                                                   nothing_runs):
     out = tmp_path / "run"
@@ -333,6 +336,32 @@ def test_a_row_cut_mid_way_is_repaired_and_said(tmp_path):
     rows, repairs = run_io.read_csv_checked(path)
     assert len(rows) == 2 and repairs == [(None, "line 4 has 4 cells for 3 columns: dropped")]
     assert run_io.read_csv_checked(tmp_path / "m.csv")[0] == rows
+
+
+# ------------------------------------------------------------------------ checkpoints ---
+
+def test_a_failed_read_raises_one_error_without_the_noise_of_its_sibling_tasks(tmp_path, caplog, monkeypatch):
+    """What orbax does when one of its concurrent reads fails (issue 65): the sibling asyncio tasks' failures
+    are logged with tracebacks, and an un-retrieved future reaches sys.unraisablehook, before the error."""
+    c = checkpoint.Checkpointer(tmp_path / "c")
+    asyncio_level = logging.getLogger("asyncio").level
+    c.save(1, {"w": np.zeros(3, np.float32)}, {"algorithm": "ppo"})
+    unraisable = []
+    monkeypatch.setattr(sys, "unraisablehook", unraisable.append)
+
+    def noisy_restore(*args, **kwargs):
+        for _ in range(3):
+            logging.getLogger("asyncio").error("Task exception was never retrieved", exc_info=ValueError("DATA_LOSS"))
+            sys.unraisablehook(type("Unraisable", (), {"exc_value": ValueError("DATA_LOSS")})())
+        raise ValueError("DATA_LOSS: Error reading local file [tensorstore_spec='{...}']")
+
+    monkeypatch.setattr(c._manager, "restore", noisy_restore)
+    with caplog.at_level(logging.DEBUG):
+        with pytest.raises(checkpoint.CheckpointError, match=r"unreadable \(metadata\): ValueError: DATA_LOSS: "
+                                                             r"Error reading local file$"):
+            c.read_meta(1)
+    assert not caplog.records and not unraisable
+    assert logging.getLogger("asyncio").level == asyncio_level and sys.unraisablehook == unraisable.append
 
 
 # ------------------------------------------------------------------------ training runs ---

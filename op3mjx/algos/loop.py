@@ -642,12 +642,11 @@ def _host_loop(step_fn, devices, ts_host, env_host, total_updates: int,
         nonfinite = _nonfinite_parts(ts_host, msum)
         if nonfinite:  # before any report or checkpoint: the last checkpoint stays the last good state
             kept = None if checkpointer is None else checkpointer.latest_step()
+            where = f"update {current}" if n == 1 else f"updates {current - n + 1}-{current}"
+            last = "no checkpoint was written before it" if kept is None else f"the last checkpoint, update {kept}, is kept"
             raise NonFiniteTrainingError(
-                (f"training diverged in update {current}" if n == 1 else
-                 f"training diverged in updates {current - n + 1}-{current}")
-                + f" (of {total_updates}): not finite: {'; '.join(nonfinite)}. Nothing of it is saved; "
-                + ("no checkpoint was written before it" if kept is None else f"the last checkpoint, update {kept}, is kept")
-                + " (a smaller learning rate or reward scale may help)")
+                f"training diverged in {where} (of {total_updates}): not finite: {'; '.join(nonfinite)}. Nothing of "
+                f"it is saved; {last} (a smaller learning rate or reward scale may help)")
         metrics = _chunk_metrics(msum, ssum, n, dt, steps_per_update, walltime)
         params_host = _inference_params(ts_host)
         if evaluator is not None and current in eval_points:
