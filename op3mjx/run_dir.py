@@ -68,21 +68,23 @@ def checkpointed_update(out: Path) -> int:
 
 
 def latest_checkpoint(out: Path) -> tuple[int | None, dict | None, Path | None]:
-    """(update, meta, folder) of the checkpoint a resume continues from: the furthest of the full and the
-    portable ones, the full one on a tie (as `loop.train` picks). CheckpointError if unreadable."""
+    """(update, meta, folder) of the checkpoint a resume continues from: the newest readable one of the
+    full and the portable ones, the full one on a tie, as `loop.train` picks (every array is read to
+    know; a warning names unreadable newer ones). CheckpointError if none is readable."""
     from op3mjx.algos import checkpoint as ckpt_lib
-    best = (None, None, None)
-    for sub in (CHECKPOINT_SUBDIR, PORTABLE_CHECKPOINT_SUBDIR):
-        if not checkpoint_steps(out / sub):
-            continue
-        checkpointer = ckpt_lib.Checkpointer(str(out / sub), None)
-        try:
-            latest = checkpointer.latest_step()
-            if latest is not None and (best[0] is None or latest > best[0]):
-                best = (latest, checkpointer.read_meta(latest), out / sub)
-        finally:
-            checkpointer.close()
-    return best
+    checkpointers = [ckpt_lib.Checkpointer(str(out / sub), None) if checkpoint_steps(out / sub) else None
+                     for sub in (CHECKPOINT_SUBDIR, PORTABLE_CHECKPOINT_SUBDIR)]
+    try:
+        candidates = ckpt_lib.resume_candidates(*checkpointers)
+        if not candidates:
+            return None, None, None
+        checkpointer, update, meta = ckpt_lib.restore_newest_readable(
+            candidates, lambda c, step: c.check_readable(step), set_aside=False, warn=lambda m: _log(f"warning: {m}"))
+        return update, meta, Path(checkpointer.directory)
+    finally:
+        for c in checkpointers:
+            if c is not None:
+                c.close()
 
 
 @dataclasses.dataclass
