@@ -141,7 +141,8 @@ class OP3Env(Env):
         self.scenario = scenarios.get_scenario(config.scenario)
         self.terrain = scene.get_terrain(self.scenario.terrain or config.terrain)
         self.mj_model = scene.build_model(self.terrain, config.sim, self.scenario.vibration, self.scenario.impacts)
-        self.sys = mjx.put_model(self.mj_model)
+        # on this process's device: mjx's default, jax.devices()[0], is process 0's in a multi-process run
+        self.sys = mjx.put_model(self.mj_model, device=jax.local_devices()[0])
         self.preprocessor = preprocess.make_preprocessor(config.preprocess, **dict(config.preprocess_params))
         self.dt = float(self.mj_model.opt.timestep)
         self.default_gait = gait.GaitParams.default().replace(x_move=jnp.float32(config.step_length))

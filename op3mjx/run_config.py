@@ -271,7 +271,7 @@ def validate(config: RunConfig) -> Plan:
         raise RunConfigError(str(e)) from e
 
     # sizes (what loop.train / brax check, done here before any env is built)
-    ndev = jax.local_device_count()
+    ndev = jax.local_device_count() * jax.process_count()  # all processes' devices (op3mjx.distributed)
     if num_envs % ndev:
         raise RunConfigError(f"num_envs={num_envs} (--num-envs) is not divisible by the number of devices "
                              f"({ndev}); each device must get the same number of envs")

@@ -9,6 +9,7 @@ CLI::
         [--randomize [--set env.randomization.kp_scale=0.8,1.2]] [--set env.scenario=vibrating] \\
         [--time-budget 300] [--init-std 0.1] \\
         [--init-from runs/earlier_stage | --start-at-default-gait | --start-at-action 0.3,0,0,0,-0.3,-0.3]
+        [--coordinator-address HOST:PORT --num-processes N --process-id I | --distributed auto]
 
     python -m op3mjx.train --algo trpo --list-keys      # every --set key with its type and default
 
@@ -48,6 +49,9 @@ Run directory (`out_dir`)::
     eval_record.npz    the final evaluation's episode 0, step by step (`EvalResult.episode_record_npz`)
     summary.json       written last, only when the run completed: timings, throughput, final eval
 
+Several processes (one per host, `op3mjx.distributed`, docs/cluster.md) train one run: `--num-envs` is their
+total, and process 0 alone writes `--out` (the others train in a scratch directory that is removed).
+
 Every JSON/CSV/params file is written atomically (tmp + os.replace). Units: one env step = one gait step =
 128 physics steps (`PHYSICS_STEPS_PER_ENV_STEP`).
 
@@ -63,6 +67,7 @@ import math
 import os
 import shlex
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -71,7 +76,7 @@ import numpy as np
 
 from op3mjx import env as env_lib
 from op3mjx import preprocess as preprocess_lib
-from op3mjx import gait, provenance, run_io, scene
+from op3mjx import distributed, gait, provenance, run_io, scene
 from op3mjx.algos import ALGORITHMS, CheckpointError, CheckpointMismatchError
 from op3mjx.brax_env import randomization_fn, training_env
 from op3mjx.networks import (FORMAT, NetworkConfig, deterministic_policy, load_run, network_factory,
@@ -450,6 +455,8 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
     finally:
         reporter.close()
     train_time = time.time() - t_train
+    if jax.process_index() > 0:  # several processes: process 0 alone exports, evaluates, writes the summary
+        return {}
     env_steps = int(final_metrics.get("env_steps", reporter.last_env_steps)) if cfg.algo in LOOP_ALGOS \
         else reporter.last_env_steps
     params = jax.device_get(params)
@@ -591,6 +598,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="per-env domain randomisation (op3mjx.randomize; ranges: --set env.randomization.<field>)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--list-keys", action="store_true", help="list every --set key of --algo and exit")
+    distributed.add_arguments(p)
     return p
 
 
@@ -630,6 +638,17 @@ def main(argv: list[str] | None = None) -> int:
     if missing:
         parser.error(f"the following arguments are required: {', '.join(missing)}")
     try:
+        processes = distributed.initialize(distributed.from_args(args))  # before any other jax computation
+        if processes["process_count"] > 1:
+            _log(f"process {processes['process_index']} of {processes['process_count']}: devices "
+                 f"{', '.join(processes['local_devices'])} of {processes['global_device_count']}")
+            if args.algo not in LOOP_ALGOS:
+                raise RunConfigError(f"--algo {args.algo} runs in one process; several processes train "
+                                     f"{', '.join(LOOP_ALGOS)}")
+        if processes["process_index"] > 0:  # process 0 writes --out; this one trains in a scratch dir
+            with tempfile.TemporaryDirectory(prefix="op3mjx_train_process_") as scratch:
+                run(dataclasses.replace(config_from_args(args), out_dir=scratch), progress=False, argv=argv)
+            return 0
         summary = run(config_from_args(args), progress=not args.no_progress, argv=argv)
     except (RunConfigError, CheckpointError, CheckpointMismatchError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -72,9 +72,13 @@ class Checkpointer:
 
     def __init__(self, directory: str, max_to_keep: Optional[int] = 3):
         self.directory = os.path.abspath(os.fspath(directory))
+        # this process alone: in a multi-process run one process (loop.train: process 0) reads and writes
+        # checkpoints, so orbax must not wait at barriers for the others
+        me = jax.process_index()
         options = ocp.CheckpointManagerOptions(
             max_to_keep=max_to_keep, enable_async_checkpointing=False,
-            create=True)
+            create=True, multiprocessing_options=ocp.options.MultiprocessingOptions(
+                primary_host=me, active_processes={me}))
         self._manager = ocp.CheckpointManager(self.directory, options=options)
 
     def close(self) -> None:

@@ -3,6 +3,11 @@
 Host copies are numpy arrays (no weak types, so feeding them back never recompiles). Device
 copies carry a leading device axis: the learner state is replicated (``[ndev, ...]``, identical
 slices), the env state is split (``[ndev, num_envs // ndev, ...]``).
+
+In a multi-process run (``op3mjx.distributed``) the pmap spans every process's devices
+(``pmap_devices``) so that its collectives average over all of them, while each process holds and
+feeds only its own devices' slices (``local_devices``, ``local_rows``): ``ndev`` above is then the
+number of this process's devices and ``num_envs`` this process's envs.
 """
 
 from __future__ import annotations
@@ -11,6 +16,30 @@ import jax
 import numpy as np
 
 AXIS = "i"  # the pmap axis name that gradients, Fisher products and statistics are averaged over
+
+
+def pmap_devices(max_per_process: int | None = None) -> list:
+    """The devices a pmap spans: each process's first ``max_per_process`` devices (all: None), in
+    ``jax.devices()`` order, the same list in every process; one process: its local devices."""
+    taken: dict = {}
+    out = []
+    for d in jax.devices():
+        if max_per_process is None or taken.get(d.process_index, 0) < max_per_process:
+            taken[d.process_index] = taken.get(d.process_index, 0) + 1
+            out.append(d)
+    if len(set(taken.values())) > 1:
+        raise ValueError(f"every process must have the same number of devices, got {taken} (process: count)")
+    return out
+
+
+def local_devices(devices) -> list:
+    """This process's devices among ``devices``, in their order (the order a pmap feeds them)."""
+    return [d for d in devices if d.process_index == jax.process_index()]
+
+
+def local_rows(x, devices):
+    """The rows of ``x`` (``[len(devices), ...]``) that go to this process's devices."""
+    return x[np.array([i for i, d in enumerate(devices) if d.process_index == jax.process_index()])]
 
 
 def to_host(tree):

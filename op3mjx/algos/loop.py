@@ -17,6 +17,16 @@ evenly over the local devices (``jax.pmap``, axis ``'i'``); the learner
 state is replicated and kept identical by ``pmean``-ed gradients / FVPs
 (host <-> device moves: ``op3mjx.algos.devices``).
 
+Several processes (``op3mjx.distributed``): the pmap spans every process's
+devices, so the ``pmean``/``psum`` above average over all of them and the
+learner state is identical in every process.  ``num_envs`` is the total;
+each process resets and steps its devices' share, from its rows of the same
+global env keys (and ``fold_in(axis_index)`` rollout keys), so no two
+processes simulate the same envs.  Process 0 alone writes checkpoints; at the
+start it sends its (restored or fresh) learner state to the others, whose
+envs then start new episodes (on a resume only process 0's envs continue
+exactly).  A time budget stops every process at process 0's boundary.
+
 Structure.  ``training_step`` (one update: ``acting.generate_unroll`` with
 brax's policy, normaliser update, ``algorithm.update``) is a plain function;
 ``training_chunk`` runs it ``n`` times in a ``lax.fori_loop`` whose trip
@@ -77,6 +87,7 @@ from brax.training.agents.ppo import losses as ppo_losses
 from brax.training.agents.ppo import networks as ppo_networks
 import flax
 import jax
+from jax.experimental import multihost_utils
 import jax.numpy as jnp
 import numpy as np
 
@@ -371,9 +382,8 @@ def train(
     if episode_length is None:
         raise ValueError("episode_length must be given")
     ensure_brax_compat()
-    devices = jax.local_devices()
-    if max_devices_per_host:
-        devices = devices[:max_devices_per_host]
+    # all processes' devices (one process: the local ones); ndev counts them all
+    devices = devices_lib.pmap_devices(max_devices_per_host or None)
     ndev = len(devices)
     _validate_common(num_timesteps, num_envs, episode_length, action_repeat,
                      num_evals, num_eval_envs, checkpoint_every, resume,
@@ -395,7 +405,7 @@ def train(
                action_repeat=action_repeat, randomization_fn=v_randomization_fn)
 
     pmapped_reset = jax.pmap(env.reset, axis_name=AXIS, devices=devices)
-    env_state = _reset_envs(pmapped_reset, key_env, num_envs, ndev)
+    env_state = _reset_envs(pmapped_reset, key_env, num_envs, devices)
     if "final_obs" not in env_state.info:
         raise ValueError("the wrapped env must record state.info['final_obs'] "
                          "(keep op3mjx.algos.loop.FinalObsWrapper in wrap_env_fn)")
@@ -444,16 +454,19 @@ def train(
         steps_per_update=int(steps_per_update), seed=int(seed),
         num_devices=ndev, network_factory=repr(network_factory))
 
-    checkpointer = (None if checkpoint_dir is None else
+    writer = jax.process_index() == 0  # several processes: process 0 alone reads and writes checkpoints
+    checkpointer = (None if checkpoint_dir is None or not writer else
                     ckpt_lib.Checkpointer(checkpoint_dir, max_to_keep))
-    portable = (None if portable_checkpoint_dir is None else
+    portable = (None if portable_checkpoint_dir is None or not writer else
                 ckpt_lib.Checkpointer(portable_checkpoint_dir, 1))
     try:
         if checkpointer is not None:
             ts_host, env_host = _restore_or_fresh(
                 checkpointer, portable, resume, ts_host, env_host, meta,
                 lambda step: devices_lib.merge_envs(_reset_envs(
-                    pmapped_reset, jax.random.fold_in(key_env, step), num_envs, ndev)))
+                    pmapped_reset, jax.random.fold_in(key_env, step), num_envs, devices)))
+        if jax.process_count() > 1:  # every process starts from process 0's learner state (module docstring)
+            ts_host = multihost_utils.broadcast_one_to_all(ts_host)
         evaluator = None
         if run_evals and num_evals > 0:
             evaluator = _make_evaluator(
@@ -503,9 +516,11 @@ def _warm_start(algorithm, config, ts: TrainState, init_params) -> TrainState:
                       opt_state=devices_lib.to_host(algorithm.init_opt_state(config, params, normalizer)))
 
 
-def _reset_envs(pmapped_reset, key, num_envs: int, ndev: int) -> State:
-    """``num_envs`` envs reset from ``key`` by the pmapped batch reset: leaves [ndev, num_envs / ndev, ...]."""
-    return pmapped_reset(jnp.reshape(jax.random.split(key, num_envs), (ndev, num_envs // ndev, -1)))
+def _reset_envs(pmapped_reset, key, num_envs: int, devices) -> State:
+    """This process's share of ``num_envs`` envs reset from ``key`` by the pmapped batch reset: leaves
+    [local devices, num_envs / len(devices), ...] (all of them in a single process)."""
+    keys = jnp.reshape(jax.random.split(key, num_envs), (len(devices), num_envs // len(devices), -1))
+    return pmapped_reset(devices_lib.local_rows(keys, devices))
 
 
 def _restore_or_fresh(checkpointer, portable, resume: bool, ts_host, env_host, meta,
@@ -579,10 +594,11 @@ def _host_loop(step_fn, devices, ts_host, env_host, total_updates: int,
                checkpoint_every: Optional[int], checkpointer, portable, meta, evaluator,
                make_policy, progress_fn, policy_params_fn, time_budget_s, t_begin):
     """Run chunks up to ``total_updates`` (or ``time_budget_s`` after ``t_begin``); checkpoint / eval / report."""
-    ndev = len(devices)
+    ndev = len(devices_lib.local_devices(devices))  # the host copies hold this process's slices
     start = int(ts_host.update_step)
     ts_dev, env_dev = devices_lib.to_devices(
-        (devices_lib.replicate(ts_host, ndev), devices_lib.split_envs(env_host, ndev)), devices)
+        (devices_lib.replicate(ts_host, ndev), devices_lib.split_envs(env_host, ndev)),
+        devices_lib.local_devices(devices))
     # Metric structure (tracing only, no compile) for the chunk's zero sums.
     out_shape = jax.eval_shape(
         jax.pmap(step_fn, axis_name=AXIS, devices=devices), (ts_dev, env_dev))
@@ -628,6 +644,8 @@ def _host_loop(step_fn, devices, ts_host, env_host, total_updates: int,
         # checkpoint (which a resume redoes and replaces), never a checkpoint without its report.
         over_budget = (time_budget_s is not None and current < total_updates
                        and time.time() - t_begin >= time_budget_s)
+        if time_budget_s is not None and jax.process_count() > 1:  # all stop where process 0's clock says
+            over_budget = bool(multihost_utils.broadcast_one_to_all(np.bool_(over_budget)))
         if over_budget:
             metrics["stopped_by_time_budget"] = True
         progress_fn(env_steps, metrics)
