@@ -364,7 +364,8 @@ def _log(msg: str) -> None:
 
 
 def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None) -> dict:
-    """Trains, evaluates and writes `config.out_dir` (see the module docstring); returns the summary.
+    """Trains, evaluates and writes `config.out_dir` (see the module docstring); returns the summary ({} in the
+    processes other than 0 of a multi-process run, which stop after training).
 
     Raises RunConfigError (bad input, out-dir conflict) before anything is built or compiled, and the algos
     loop's CheckpointError / CheckpointMismatchError for a corrupt / mismatched checkpoint on resume.

@@ -22,6 +22,10 @@ if algo == "ppo":  # checks that compile nothing: the env-count check and the ho
         out["odd"] = "no error"
     except ValueError as e:
         out["odd"] = str(e)
+    # the pmap's device list (one process: the local devices) and the rows each process feeds it
+    out["pmap_devices"] = [str(d) for d in devices.pmap_devices()] == [str(d) for d in jax.local_devices()]
+    out["first_per_process"] = [str(d) for d in devices.pmap_devices(1)] == [str(jax.local_devices()[0])]
+    out["local_rows"] = devices.local_rows(np.arange(4).reshape(2, 2), devices.pmap_devices()).tolist()
     same = devices.to_devices(devices.replicate({"w": np.arange(3.0)}, 2), jax.local_devices())
     devices.assert_replicated(same)
     out["unreplicated"] = devices.unreplicate(same)["w"].tolist()
@@ -70,6 +74,7 @@ def test_train_each_algorithm_on_two_devices(tmp_path):
         if algo == "ppo":
             assert "not divisible by the number of devices (2)" in r["odd"]
             assert r["unreplicated"] == [0.0, 1.0, 2.0]
+            assert r["pmap_devices"] and r["first_per_process"] and r["local_rows"] == [[0, 1], [2, 3]], r
             assert "diverged across devices at ['w']" in r["diverged"], r["diverged"]
         if algo == "a2c":
             assert r["dr"]["finite"] and r["dr"]["hist"][-1][:2] == [80, 2], r["dr"]
