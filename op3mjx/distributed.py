@@ -36,6 +36,8 @@ import dataclasses
 import os
 from typing import Mapping
 
+import jax
+
 from op3mjx.typed_config import RunConfigError
 
 ENV_COORDINATOR_ADDRESS = "JAX_COORDINATOR_ADDRESS"
@@ -110,8 +112,8 @@ def settings(coordinator_address: str | None = None, num_processes: int | None =
         missing = [f"{flag} (or {variable})" for flag, (_, variable) in given.items() if values[flag][0] is None]
         if missing:
             raise RunConfigError(f"a multi-process run needs all of --coordinator-address, --num-processes and "
-                             f"--process-id; missing: {', '.join(missing)} (or pass --distributed auto inside "
-                             "a cluster that jax detects)")
+                                 f"--process-id; missing: {', '.join(missing)} (or pass --distributed auto "
+                                 "inside a cluster that jax detects)")
     if address is not None:
         _check_address(address, address_name)
     if count is not None and count < 1:
@@ -152,7 +154,6 @@ def initialize(config: DistributedConfig | None) -> dict:
     Raises RunConfigError when ``auto`` detection leaves a setting unknown.
     """
     if config is not None:
-        import jax
         if jax.config.values.get(_CPU_COLLECTIVES, "gloo") in (None, "none"):  # CPU collectives across processes
             jax.config.update(_CPU_COLLECTIVES, "gloo")
         try:
@@ -167,13 +168,7 @@ def initialize(config: DistributedConfig | None) -> dict:
 def describe() -> dict:
     """This process's place in the run: ``process_index``, ``process_count``, ``local_devices`` (names),
     ``global_device_count``, ``platform``."""
-    import jax
     return {"process_index": jax.process_index(), "process_count": jax.process_count(),
             "local_devices": [str(d) for d in jax.local_devices()],
             "global_device_count": jax.device_count(), "platform": jax.devices()[0].platform}
 
-
-def is_main_process() -> bool:
-    """True in process 0 (the only one that writes a run's outputs) and in a single-process run."""
-    import jax
-    return jax.process_index() == 0

@@ -54,14 +54,19 @@ def test_bad_settings_are_clear_errors(kwargs, env, message):
         distributed.settings(environ=env, **kwargs)
 
 
-def test_cli_refuses_incomplete_settings_before_starting_jax(tmp_path):
-    env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_NUM_PROCESSES="2")
-    env.pop("JAX_COORDINATOR_ADDRESS", None)
-    env.pop("JAX_PROCESS_ID", None)
+@pytest.mark.parametrize("flags, env, message", [
+    (["--process-id", "1"], {"JAX_NUM_PROCESSES": "2"},
+     "missing: --coordinator-address (or JAX_COORDINATOR_ADDRESS)"),
+    (["--distributed", "auto"], {}, "jax.distributed.initialize: coordinator_address should be defined"),
+])
+def test_cli_refuses_settings_it_cannot_complete(flags, env, message, tmp_path):
+    cluster = ("JAX_COORDINATOR", "JAX_NUM_PROCESSES", "JAX_PROCESS", "SLURM_", "OMPI_", "KUBERNETES_")
+    env = dict({k: v for k, v in os.environ.items() if not k.startswith(cluster)},  # nothing for jax to detect
+               JAX_PLATFORMS="cpu", **env)
     proc = subprocess.run([sys.executable, "-m", "op3mjx.train", "--timesteps", "8", "--out", str(tmp_path / "r"),
-                           "--process-id", "1"], cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+                           *flags], cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 2, proc.stderr[-3000:]
-    assert "missing: --coordinator-address (or JAX_COORDINATOR_ADDRESS)" in proc.stderr, proc.stderr[-3000:]
+    assert message in proc.stderr, proc.stderr[-3000:]
     assert not (tmp_path / "r").exists()
 
 
