@@ -82,6 +82,7 @@ TINY = ["--algo", "ppo", "--preprocess", "raw", "--terrain", "flat", "--num-envs
 # Runs op3mjx.train's CLI with the algorithm's train wrapped: writes what this process saw to argv[1].
 PROCESS = r"""
 import hashlib, json, sys
+import jax
 import numpy as np
 from op3mjx import train
 from op3mjx.algos import ALGORITHMS
@@ -95,7 +96,6 @@ def recording_train(env, num_timesteps, progress_fn, **kwargs):
         seen["losses"].append(float(metrics["training/total_loss"]))
         progress_fn(env_steps, metrics)
     make_policy, params, metrics = entry.train(env, num_timesteps, progress_fn=progress, **kwargs)
-    import jax
     leaves = [np.ascontiguousarray(np.asarray(x)) for x in jax.tree_util.tree_leaves(jax.device_get(params))]
     seen["params_sha256"] = hashlib.sha256(b"".join(x.tobytes() for x in leaves)).hexdigest()
     seen["update_step"] = int(metrics["update_step"])
@@ -103,7 +103,6 @@ def recording_train(env, num_timesteps, progress_fn, **kwargs):
 
 ALGORITHMS["ppo"] = entry._replace(train=recording_train)
 rc = train.main(argv)
-import jax
 seen.update(rc=rc, process_index=jax.process_index(), process_count=jax.process_count(),
             global_devices=jax.device_count(), local_devices=jax.local_device_count())
 with open(report, "w") as f:
