@@ -148,7 +148,8 @@ class OP3Env(Env):
         if config.course is not None:
             self.terrain = config.course.template(self.terrain)
         self.mj_model = scene.build_model(self.terrain, config.sim, self.scenario.vibration, self.scenario.impacts)
-        self.sys = mjx.put_model(self.mj_model)
+        # on this process's device: mjx's default, jax.devices()[0], is process 0's in a multi-process run
+        self.sys = mjx.put_model(self.mj_model, device=jax.local_devices()[0])
         self.preprocessor = preprocess.make_preprocessor(config.preprocess, **dict(config.preprocess_params))
         self.dt = float(self.mj_model.opt.timestep)
         self.default_gait = gait.GaitParams.default().replace(x_move=jnp.float32(config.step_length))
