@@ -1,6 +1,6 @@
 """Static facts about the ROBOTIS OP3 used across the package (see OP3_FACTS.md).
 
-Joint order is the MJCF order of `assets/op3.xml`: the order of `qpos[7:]`, `qvel[6:]` and `ctrl`.
+Joint order is the MJCF order of `op3mjx/assets/op3.xml`: the order of `qpos[7:]`, `qvel[6:]` and `ctrl`.
 """
 
 import numpy as np

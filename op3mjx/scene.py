@@ -30,7 +30,7 @@ import numpy as np
 if TYPE_CHECKING:  # scenarios imports this module
     from op3mjx import scenarios
 
-ASSET_DIR = Path(__file__).resolve().parent.parent / "assets"
+ASSET_DIR = Path(__file__).resolve().parent / "assets"  # package data (pyproject package-data)
 ROBOT_XML = ASSET_DIR / "op3.xml"
 
 SHAKER_BODY, SHAKER_FLOOR = "shaker", "shaker_floor"

@@ -1,16 +1,14 @@
 """Tests of the walking-pattern generator against OP3_FACTS sections 8-9 and forward kinematics."""
 
 import math
-import pathlib
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from op3mjx import gait, robot
+from op3mjx import gait, robot, scene
 
-MODEL_PATH = pathlib.Path(__file__).resolve().parents[1] / "assets" / "op3.xml"
 T, DSP = 0.6, 0.2
 L_SSP = (DSP * T / 4, (2 - DSP) * T / 4)  # 0.03 .. 0.27 s
 R_SSP = ((2 + DSP) * T / 4, (4 - DSP) * T / 4)  # 0.33 .. 0.57 s
@@ -281,10 +279,9 @@ def test_validate_accepts_defaults_and_names_the_bad_parameter():
 
 # ----- against MuJoCo forward kinematics of our model -----
 
-@pytest.mark.skipif(not MODEL_PATH.exists(), reason="assets/op3.xml not written yet")
 def test_ik_matches_mujoco_model_kinematics():
     mujoco = pytest.importorskip("mujoco")
-    model = mujoco.MjModel.from_xml_path(str(MODEL_PATH))
+    model = mujoco.MjModel.from_xml_path(str(scene.ROBOT_XML))
     data = mujoco.MjData(model)
     names = [model.joint(j).name for j in range(1, model.njnt)]
     assert tuple(names) == robot.JOINT_NAMES
