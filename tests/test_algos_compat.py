@@ -7,10 +7,22 @@ import pytest
 from op3mjx.algos import ALGORITHMS, compat, probe
 
 
-def test_shim_installs_device_put_replicated_with_old_semantics():
-    assert compat.ensure_brax_compat() in (True, False)
-    assert callable(jax.device_put_replicated)
-    assert compat.ensure_brax_compat() == compat.ensure_brax_compat()  # idempotent
+def test_shim_is_installed_only_where_jax_lacks_device_put_replicated(monkeypatch):
+    monkeypatch.delattr(jax, "device_put_replicated", raising=False)  # as in jax 0.10.2 and 0.11.2
+    assert compat.ensure_brax_compat() is True
+    assert jax.device_put_replicated is compat.device_put_replicated
+    assert compat.ensure_brax_compat() is True  # idempotent: the shim stays
+    assert jax.device_put_replicated is compat.device_put_replicated
+
+    def native(x, devices):
+        return x
+
+    monkeypatch.setattr(jax, "device_put_replicated", native)  # a jax that still has it: left alone
+    assert compat.ensure_brax_compat() is False
+    assert jax.device_put_replicated is native
+
+
+def test_shim_has_the_removed_functions_semantics():
     devices = jax.local_devices()
     x = {"a": np.arange(6.0, dtype=np.float32).reshape(2, 3), "b": np.int32(7)}
     y = compat.device_put_replicated(x, devices)
