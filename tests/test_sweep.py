@@ -34,15 +34,50 @@ REPO = Path(__file__).resolve().parent.parent
 
 # ------------------------------------------------------------------------------ paper transcription ---
 
-def test_paper_tables_complete_and_average_is_mean_of_axes():
-    assert set(paper.PAPER_TABLES) == {"ppo", "trpo", "a2c"}
+STUDY_TEXT = REPO.parent / "shared" / "seeds" / "000_d7ca5cdccecd909d.txt"  # shared/ lies beside the checkout
+STUDY_ALGO_NAMES = {"ppo": "PPO2", "trpo": "TRPO", "a2c": "A2C"}  # as the study's table captions name them
+
+
+def test_paper_tables_cover_the_grid_and_each_average_is_the_mean_of_its_axes():
+    """A mistyped digit in any of a row's four numbers breaks its mean: the study prints 6 decimals, so the
+    mean of the three printed axes and the printed Average differ by at most 1e-6 (rounding of each)."""
+    assert tuple(paper.PAPER_TABLES) == paper.ALGOS
     for algo, table in paper.PAPER_TABLES.items():
         assert tuple(table) == paper.PREPROCESSINGS
         for prep, (x, y, z, avg) in table.items():
-            assert abs((x + y + z) / 3 - avg) < 2e-6, (algo, prep)
-    assert paper.PAPER_TABLES["ppo"]["wavelet"] == (0.836231, 0.950575, 1.879724, 1.222177)
-    assert paper.PAPER_TABLES["trpo"]["fuzzy_b"][3] == 1.223008
-    assert paper.PAPER_TABLES["a2c"]["raw"][0] == 0.866369
+            assert abs((x + y + z) / 3 - avg) <= 1e-6 + 1e-12, (algo, prep)
+
+
+def _study_tables(text: str) -> dict[str, dict[str, tuple[float, ...]]]:
+    """{algo: {method label: (Acc (x), Acc (y), Acc (z), Average)}} read from the study's Tables 3-5."""
+    lines = text.splitlines()
+    tables_read = {}
+    for algo, number in paper.TABLE_NUMBERS.items():
+        caption = f"Table {number}. Standard deviation of the {STUDY_ALGO_NAMES[algo]} training results."
+        start = lines.index(caption)
+        header = next(i for i in range(start, len(lines)) if lines[i].startswith("Method\t"))
+        assert lines[header].split("\t") == ["Method", "Acc (x)", "Acc (y)", "Acc (z)", "Average"]
+        rows = {}
+        for line in lines[header + 1:]:
+            if not line.strip():
+                break
+            label, *values = line.split("\t")
+            rows[label] = tuple(float(v) for v in values)
+        tables_read[algo] = rows
+    return tables_read
+
+
+@pytest.mark.skipif(not STUDY_TEXT.is_file(), reason=f"the study's text is not at {STUDY_TEXT}")
+def test_paper_tables_and_claim_quotes_match_the_study_text():
+    text = STUDY_TEXT.read_text(encoding="utf-8")
+    study = _study_tables(text)
+    for algo in paper.ALGOS:
+        assert list(study[algo]) == [paper.METHOD_LABELS[p] for p in paper.PREPROCESSINGS], algo
+        for prep in paper.PREPROCESSINGS:
+            assert study[algo][paper.METHOD_LABELS[prep]] == paper.PAPER_TABLES[algo][prep], (algo, prep)
+    prose = " ".join(text.split())
+    for key, _, quote, _ in paper.CLAIMS:
+        assert quote.startswith('"') and quote.endswith('"') and quote.strip('"') in prose, key
 
 
 # ----------------------------------------------------------------------------------- statistics ---
