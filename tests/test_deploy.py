@@ -549,55 +549,20 @@ def test_committed_policy_outwalks_the_default_gait_on_paper_x4(zero_policy_dir)
     assert trained.distance.mean() > default.distance.mean() + 0.2
 
 
-WARM_POLICY = REPO / "assets" / "policies" / "ppo_paper_x4_warm"
+OLD_PHYSICS = scene.SimConfig(iterations=2, eulerdamp=True)  # the default before 2026-12-20
 
 
-@pytest.mark.parametrize("name, algo, sim, min_crossed", [
-    # PPO warm-started from the one-round clone, physics before 2026-12-20: 93/128 when measured, 9 of these 16
-    ("ppo_paper_x4_warm", "ppo", scene.SimConfig(iterations=2, eulerdamp=True), 5),
-    # the three-DAgger-round clone in today's default physics: 114/128, 14 of these 16
-    ("clone_paper_x4", "imitation", scene.SimConfig(), 12),
-    # 10 PPO updates from that clone: 117/128, 12 of these 16
-    ("ppo_paper_x4_dagger3", "ppo", scene.SimConfig(), 10),
-    # 46 PPO updates of 4096 envs on an H100 from that clone: 122/128, 16 of these 16
-    ("ppo_paper_x4_gpu", "ppo", scene.SimConfig(), 13),
+@pytest.mark.parametrize("name, algo, sim", [
+    ("ppo_paper_x4_warm", "ppo", OLD_PHYSICS),
+    ("clone_paper_x4", "imitation", scene.SimConfig()),
+    ("ppo_paper_x4_dagger3", "ppo", scene.SimConfig()),
+    ("ppo_paper_x4_gpu", "ppo", scene.SimConfig()),
+    ("clone_flat_and_paper_x4", "imitation", OLD_PHYSICS),
+    ("ppo_flat_and_paper_x4", "ppo", OLD_PHYSICS),
 ])
-def test_shipped_staircase_policy_crosses_paper_x4_in_native_mujoco(name, algo, sim, min_crossed):
-    """Each shipped `paper_x4` policy (trained in MJX) runs in the physics it was made in and crosses the x4
-    staircase closed loop in the C engine in a good share of episodes, where the default gait never does."""
+def test_shipped_policy_loads_with_its_algorithm_and_physics(name, algo, sim):
+    """Each shipped policy loads and is evaluated in the physics it was trained in. How often each crosses is a
+    research number, re-measured by `python -m experiments.check_results`, not tested here."""
     policy = deploy.Policy.load(REPO / "assets" / "policies" / name)
     assert policy.algo == algo
     assert evaluate.env_config_for(policy).sim == sim
-    stairs = evaluate.evaluate_mujoco(policy, "paper_x4", episodes=16, seed=1)
-    assert not stairs.nonfinite.any()
-    assert stairs.success.sum() >= min_crossed and stairs.distance[stairs.success].min() > 1.2
-
-
-CLONE_BOTH = REPO / "assets" / "policies" / "clone_flat_and_paper_x4"
-
-
-def test_two_terrain_clone_walks_flat_ground_and_crosses_paper_x4_in_native_mujoco():
-    """The shipped two-terrain clone (trained in MJX on flat and paper_x4) in the C engine: it walks flat ground
-    (128/128 when measured), where the staircase-only policy falls every time, and crosses the x4 staircase in
-    a good share of episodes (73/128 when measured)."""
-    clone = deploy.Policy.load(CLONE_BOTH)
-    flat = evaluate.evaluate_mujoco(clone, "flat", episodes=8, seed=1)
-    stairs = evaluate.evaluate_mujoco(clone, "paper_x4", episodes=16, seed=1)
-    staircase_only = evaluate.evaluate_mujoco(deploy.Policy.load(WARM_POLICY), "flat", episodes=4, seed=1)
-    assert not (flat.nonfinite.any() or stairs.nonfinite.any())
-    assert flat.success.all() and staircase_only.fell.all()
-    assert stairs.success.sum() >= 4
-
-
-PPO_BOTH = REPO / "assets" / "policies" / "ppo_flat_and_paper_x4"
-
-
-def test_randomised_ppo_from_the_clone_keeps_flat_ground_and_crosses_paper_x4_in_native_mujoco():
-    """The shipped 10 randomised PPO updates from the two-terrain clone (`--init-std 0.1`): flat ground every time
-    (128/128 when measured) and the x4 staircase more often than the clone (90/128 and 73/128 when measured; 12 and
-    9 of these 16)."""
-    policy = deploy.Policy.load(PPO_BOTH)
-    flat = evaluate.evaluate_mujoco(policy, "flat", episodes=8, seed=1)
-    stairs = evaluate.evaluate_mujoco(policy, "paper_x4", episodes=16, seed=1)
-    assert not (flat.nonfinite.any() or stairs.nonfinite.any())
-    assert flat.success.all() and stairs.success.sum() >= 9
