@@ -11,6 +11,7 @@ import importlib.metadata
 import json
 import os
 import shutil
+import site
 import subprocess
 import sys
 import sysconfig
@@ -24,10 +25,11 @@ SOURCES = ("pyproject.toml", "op3mjx", "experiments", "benchmarks")  # what pypr
 
 _IMPORT_AND_BUILD = """
 import json
+import mujoco
 import op3mjx
 from op3mjx import robot, scene
 model = scene.build_model("paper")
-hinges = [model.joint(j).name for j in range(model.njnt) if model.jnt_type[j] == 3]  # mjJNT_HINGE
+hinges = [model.joint(j).name for j in range(model.njnt) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE]
 actuated = [model.joint(model.actuator_trnid[a, 0]).name for a in range(model.nu)]
 print(json.dumps({"package": op3mjx.__file__, "robot_xml": str(scene.ROBOT_XML), "hinges": hinges,
                   "actuated": actuated, "joint_names": list(robot.JOINT_NAMES)}))
@@ -62,9 +64,11 @@ def test_wheel_installs_into_a_fresh_venv_and_builds_the_robot(tmp_path):
     venv = tmp_path / "venv"
     _run([sys.executable, "-m", "venv", "--without-pip", str(venv)])
     python = venv / "bin" / "python"
-    site = Path(_run([str(python), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"]).stdout.strip())
-    parent = {sysconfig.get_path("purelib"), sysconfig.get_path("platlib")}
-    (site / "test_parent_packages.pth").write_text("".join(f"{p}\n" for p in sorted(parent)))
+    venv_site = Path(_run([str(python), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"]).stdout.strip())
+    parent = {sysconfig.get_path("purelib"), sysconfig.get_path("platlib"), *site.getsitepackages()}
+    if site.ENABLE_USER_SITE:
+        parent.add(site.getusersitepackages())
+    (venv_site / "test_parent_packages.pth").write_text("".join(f"{p}\n" for p in sorted(parent)))
     _run([str(python), "-m", "pip", "install", "--no-deps", "--no-index", str(wheel)])
 
     outside = tmp_path / "elsewhere"  # not the repo, so `import op3mjx` cannot find the checkout
@@ -72,6 +76,6 @@ def test_wheel_installs_into_a_fresh_venv_and_builds_the_robot(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     out = _run([str(python), "-c", _IMPORT_AND_BUILD], cwd=outside, env=env).stdout
     found = json.loads(out.strip().splitlines()[-1])
-    assert Path(found["package"]).is_relative_to(site), found["package"]  # the wheel's copy, not the checkout
-    assert Path(found["robot_xml"]).is_relative_to(site) and Path(found["robot_xml"]).is_file()
+    assert Path(found["package"]).is_relative_to(venv_site), found["package"]  # the wheel's copy, not the checkout
+    assert Path(found["robot_xml"]).is_relative_to(venv_site) and Path(found["robot_xml"]).is_file()
     assert len(found["hinges"]) == 20 and found["actuated"] == found["hinges"] == found["joint_names"]
