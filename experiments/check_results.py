@@ -4,15 +4,16 @@ The test suite tests code. The numbers earlier runs measured (how often each shi
 staircase in native MuJoCo, how often the oracle's step schedule does) are checked here instead: run this after
 a change to the physics, the evaluator, the gait or a shipped policy to see whether the results still hold.
 
-    python -m experiments.check_results            # the recorded episode counts (about 15 min on 2 CPU cores)
-    python -m experiments.check_results --quick    # at most 16 episodes (9 start offsets) per check (~3 min)
+    python -m experiments.check_results            # the recorded episode counts (about 5 min on 2 CPU cores)
+    python -m experiments.check_results --quick    # at most 16 episodes (9 start offsets) per check (~1 min):
+                                                   # catches only large changes
     python -m experiments.check_results --only oracle
 
 Each check is a rate recorded as `count` of `episodes` (crossings or walks on flat ground that reach the finish
 line, native MuJoCo) and re-measured over `episodes` episodes (fewer with --quick). drift = measured rate -
-recorded rate; ok when |drift| is within two standard errors of the difference of two binomial samples of the
-recorded rate (plus half an episode): a re-measurement with other start offsets or fewer episodes passes, a real
-change does not.
+recorded rate; ok when |drift| is within three standard errors of the difference of two binomial samples of the
+recorded rate (plus half an episode): a re-measurement with other start offsets or fewer episodes passes (a
+false alarm about once in 300 checks), a real change of more than that does not.
 Exit status 1 when any check drifted.
 """
 
@@ -88,12 +89,12 @@ class Row:
 
 def tolerance(rate: float, recorded_episodes: int, episodes: int) -> float:
     """Largest |drift| (in rate) taken for sampling noise between a rate recorded over `recorded_episodes` and
-    one measured over `episodes`: 2 standard errors of the difference of two binomial rates of `rate`, plus half
+    one measured over `episodes`: 3 standard errors of the difference of two binomial rates of `rate`, plus half
     an episode (so that a rate of 0 or 1 tolerates no change of outcome)."""
     if not 0.0 <= rate <= 1.0 or recorded_episodes < 1 or episodes < 1:
         raise ValueError(f"tolerance needs a rate in [0, 1] and episodes >= 1, got {rate}, {recorded_episodes}, "
                          f"{episodes}")
-    return 2.0 * math.sqrt(rate * (1.0 - rate) * (1.0 / recorded_episodes + 1.0 / episodes)) + 0.5 / episodes
+    return 3.0 * math.sqrt(rate * (1.0 - rate) * (1.0 / recorded_episodes + 1.0 / episodes)) + 0.5 / episodes
 
 
 def run_checks(checks: Sequence[Check], quick: bool = False, progress=None) -> list[Row]:

@@ -7,8 +7,8 @@ import pytest
 from experiments import check_results as cr
 
 
-def test_tolerance_is_two_standard_errors_of_a_difference_plus_half_an_episode():
-    assert cr.tolerance(0.5, 100, 100) == pytest.approx(2 * math.sqrt(0.25 * 0.02) + 0.005)
+def test_tolerance_is_three_standard_errors_of_a_difference_plus_half_an_episode():
+    assert cr.tolerance(0.5, 100, 100) == pytest.approx(3 * math.sqrt(0.25 * 0.02) + 0.005)
     assert cr.tolerance(1.0, 128, 16) == pytest.approx(0.5 / 16)  # a perfect record tolerates no failure
     for bad in ((1.5, 10, 10), (0.5, 0, 10), (0.5, 10, 0)):
         with pytest.raises(ValueError):
