@@ -28,7 +28,7 @@ from typing import ClassVar, Protocol
 import mujoco
 import numpy as np
 
-ASSET_DIR = Path(__file__).resolve().parent.parent / "assets"
+ASSET_DIR = Path(__file__).resolve().parent / "assets"  # package data (pyproject package-data)
 ROBOT_XML = ASSET_DIR / "op3.xml"
 
 SHAKER_BODY, SHAKER_FLOOR = "shaker", "shaker_floor"
