@@ -9,10 +9,7 @@ the first fall. Candidates are uniform in the policy bounds (x_move in `--x-move
     python -m experiments.constant_gait_search --terrain paper_x4 --samples 50 --out results/gait_search.json
     python -m experiments.constant_gait_search --around '{"foot_height": 0.085, ...}' --samples 30
 
-On paper_x4 (2026-12-15, this repo's CPU; results/constant_gait_search/paper_x4.json): 50 uniform samples x 3 offsets gave one setting that crossed
-once; 30 perturbations of it x 5 offsets gave at best 2 / 5 crossings (foot_height 0.085 m, x_move
-0.049 m, hip_pitch_offset 6.9 deg, z_offset 0.034 m): no constant gait crosses reliably, so the >= 80%
-target needs the gait to change along the walk (`oracle_gait_search`: timed climb steps cross from 37 of 41).
+Measured on paper_x4: results/constant_gait_search/, docs/log.md.
 """
 
 from __future__ import annotations

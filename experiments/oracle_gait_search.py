@@ -8,50 +8,17 @@ env's episode rules), counting crossings from several start offsets. Reading: if
 reliably, the gait can do the task and a policy must get the edge timing from the accelerometer; if it
 cannot, no policy over these six parameters can either (see `constant_gait_search` for the constant case).
 
-On paper_x4 (2026-12-15, this repo's CPU; results/oracle_gait_search/paper_x4.json): 1200 uniform samples,
-then two rounds of perturbations, gave a schedule that crosses from 31 of 41 start offsets in -5..5 cm
-(76%; 18 of 21 on a coarser grid) with about 2 climb steps per episode (foot_height 0.087 m, x_move
-0.06 m, hip_pitch_offset 10.7 deg, swing 0.05 m, from 5.8-15 cm before each up-step edge), while the same
-cruise gait without climbing crosses from none. Timing by the gait-step index alone does as well or better
-(`--trigger step`): climbing on the first three gait steps (0-2; the search also put steps 26-27 in, which
-no episode reaches) and cruising after them (x_move 0.037 m) crosses from 37 of 41 (90%), two climb
-steps from none. So the six parameters can carry the robot over paper_x4 well over 80% of the time, but
-only with the climbs timed, and the paper's state (one step's accelerometer window and the last action)
-holds neither the position nor the step count: a memoryless policy on it must tell "third step" from the
-accelerometer or encode a counter in its own previous action (`EnvConfig.observe_gait_step` adds the step
-count to the observation, which makes the step schedule a function of it).
+`--trigger step` times the climb by the gait-step index alone instead of the trunk position: the schedule is
+then a function of the episode clock, which `EnvConfig.observe_gait_step` adds to the paper's state (one
+step's accelerometer window and the last action, which hold neither the position nor the step count).
 
-With several `--terrain` a candidate is ranked by its crossings on the worst of them. Flat ground and paper_x4
-together (2026-12-17, this repo's CPU; results/oracle_gait_search/flat_and_paper_x4.json, 950 perturbations
-of the step schedule): the step schedule falls on flat ground (0/5), because its climb on gait step 1 topples
-the robot there, and paper_x4 is not crossed without that climb; the best compromise crosses flat 21/21 and
-paper_x4 3/21. The accelerometer windows from which steps 0 and 1 are chosen are bit-identical on the two
-terrains, so no policy of (window, clock) can climb on step 1 on the staircase only. The window before step 2
-does differ (by up to 18.6 m/s^2), and a staircase-aware oracle (`--stair-climb-from`: a milder climb on steps
-0-1 everywhere, a harder one on step 2 only where there are up-steps) crosses flat 21/21 and paper_x4 16/21:
-that is the teacher for one controller of both terrains, a policy that reads the staircase from that window.
-
-Platform heights that vary (`--height-scales`, each scale ranked as its own terrain; 2026-12-18, this repo's
-CPU, results/oracle_gait_search/paper_x4_height_scales.json, 11 start offsets per scale): the paper_x4 step
-schedule is tuned to its heights. It crosses 9/11 at x0.9 and x1, but 5/11 at x0.75 and x1.1, 2/11 at x1.25 and
-1/11 at x0.5; the two-terrain schedule is alike. The best of 150 perturbations ranked on x0.75, x1, x1.25 crosses
-5-7/11 at every scale from 0.75 to 1.25 (and 0/11 at x0.5): one clock-timed climb can be made to work across a
-+-25% height range only at about half the success. So training with `op3mjx.randomize`'s default platform range
-(x0.75-1.25) asks the policy to sense the heights from the accelerometer, or to settle for such a compromise.
-
-Randomised robots (`--randomize-robot N`: each offset in N robots drawn with `op3mjx.randomize`'s robot ranges
-as native models, `randomize.native_episodes`, the same N for every candidate; 2026-12-18, this repo's CPU,
-results/oracle_gait_search/paper_x4_randomized_robots.json, 6 robots x 5 offsets): the paper_x4 step schedule
-(3/5 in the nominal robot) crosses 4/30 with all default robot ranges, and as often with servo damping
-0.8-1.2 alone (a single damping of x0.8 or x0.9: 0/5, 1/5); friction 0.6-1.2 alone 11/30, mass 0.9-1.1 alone
-20/30, kp 0.85-1.15 alone 16/30. Ranked in those 6 robots, the best of 100 perturbations crosses 11/30; the
-two-terrain schedule ranked in 4 robots keeps flat ground (20/20) but crosses paper_x4 3/20. The open-loop
-climb is tuned to one robot: a controller that crosses in randomised robots has to correct the climb from
-what it senses, which is what the RL runs on randomised robots (`op3mjx.train --randomize`) are for.
-
-All of the above ran in the physics before 2026-12-20 (2 Newton iterations, implicit damping; each results
-file records its `sim`). In today's default (1 iteration, eulerdamp off) the paper_x4 step schedule crosses 33
-of 41 start offsets, 37 in the physics it was found in (benchmarks/results/2026-12-20_oracle_step_schedule_per_offset.jsonl).
+With several `--terrain` a candidate is ranked by its crossings on the worst of them. `--stair-climb-from`
+makes the oracle staircase-aware: the candidate's climb on the `--climb-at` steps everywhere, and the given
+file's best climb, perturbed, on the `--stair-climb-at` steps only where the terrain has up-steps (the teacher
+of one controller for flat ground and the staircase). `--height-scales` ranks each scale of the platform heights as its own terrain;
+`--randomize-robot N` runs each offset in N robots drawn with `op3mjx.randomize`'s robot ranges as native
+models (`randomize.native_episodes`, the same N for every candidate). Each results file records its `sim`.
+Measured results (results/oracle_gait_search/): docs/log.md.
 
     python -m experiments.oracle_gait_search --terrain paper_x4 --samples 1000 --out /tmp/oracle.json
     python -m experiments.oracle_gait_search --around /tmp/oracle.json --samples 300 --out /tmp/oracle_refined.json
@@ -73,10 +40,7 @@ of 41 start offsets, 37 in the physics it was found in (benchmarks/results/2026-
 
 `--mjx-check` runs the file's step schedule in the MJX training env itself (`OP3Env` with the episode
 clock observed, `rollout.evaluate`, the training evaluation's start offsets) as a jnp policy of the
-observation alone: the schedule is then exactly something a clock-observing policy can represent. On
-paper_x4 (2026-12-16, this repo's CPU, 32 episodes) it crosses 23 of 32 (72%; 90% in native MuJoCo):
-the physics differences between MJX and the C engine (and the other start offsets) cost some crossings,
-and a learned policy would have to improve on the schedule, not only copy it, to reach 80% there.
+observation alone: the schedule is then exactly something a clock-observing policy can represent.
 """
 
 from __future__ import annotations

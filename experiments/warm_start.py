@@ -1,18 +1,16 @@
 """A warm start for PPO on a staircase: the oracle's clock-timed gait schedule, cloned into the policy network.
 
-On `paper_x4` the open-loop gait falls at the first edge and PPO from scratch learned, in 5 minutes on an
-H100, to lurch forward and fall at the fourth platform (benchmarks/results/2026-12-17_nvidia_h100_training).
-The oracle search (`experiments/oracle_gait_search.py`) found that climbing on the first three gait steps and
-cruising after them crosses in 72% of MJX episodes. This script rolls that schedule out in the MJX env (with
-exploration noise in half of the envs), fits the training networks to it (`op3mjx.imitate`), evaluates the
-clone on the held evaluation episodes, and writes a run dir to start PPO from:
+On `paper_x4` the open-loop gait falls at the first edge. The oracle search (`experiments/oracle_gait_search.py`)
+found a schedule that climbs on the first three gait steps and cruises after them. This script rolls that
+schedule out in the MJX env (with exploration noise in half of the envs), fits the training networks to it
+(`op3mjx.imitate`), evaluates the clone on the held evaluation episodes, and writes a run dir to start PPO from:
 
-    python -m experiments.warm_start --dagger-rounds 1 --out results/warm_start/paper_x4_iterations1_eulerdamp0
+    python -m experiments.warm_start --dagger-rounds 3 --out runs/clone_paper_x4
     python -m op3mjx.train --algo ppo --terrain paper_x4 --set env.observe_gait_step=true \\
-        --init-from results/warm_start/paper_x4_iterations1_eulerdamp0 --num-envs 4096 --timesteps 3000000 --out runs/ppo_warm
+        --init-from runs/clone_paper_x4 --num-envs 4096 --timesteps 3000000 --out runs/ppo_warm
 
-(~4-15 min on 2 CPU cores; `results/warm_start/paper_x4/` is the same made in the physics before 2026-12-20,
-`--sim iterations=2,eulerdamp=1`.)
+(~4-15 min on 2 CPU cores; `results/warm_start/paper_x4/` is the same made in the earlier default physics,
+`--sim iterations=2,eulerdamp=1`; measured results: docs/log.md.)
 
 With several `--terrain` the teacher rolls out `--num-envs` episodes on each and one clone is fitted to all
 of them; a staircase-aware schedule (`results/oracle_gait_search/flat_and_paper_x4.json`) climbs harder on

@@ -113,19 +113,15 @@ class SimConfig:
     timestep: 0.3 s / 128 = 2.34375 ms, so one gait step (half of the 0.6 s period) is exactly 128
       physics steps and the accelerometer is sampled once per physics step (the study's 128 values
       per step).
-    iterations / ls_iterations: Newton solver budget; small budgets are what make MJX fast. On an H200
-      at 8192 envs the paper staircase ran 2.38M physics steps/s with 1 / 4, 1.68M with 2 / 4, 1.61M with
-      2 / 6 and 1.03M with 4 / 8 and body contacts, all with eulerdamp on
-      (benchmarks/results/2026-12-13_nvidia_h200_physics_throughput.md, 2026-12-15_nvidia_h200_env_throughput.md).
-      We use 1 / 4 with eulerdamp off (until 2026-12-20: 2 / 4 with it on, which every result made before then
-      ran in; their stored configs say so).
+    iterations / ls_iterations: Newton solver budget; small budgets are what make MJX fast (measured rates
+      per budget: docs/log.md). The default is 1 / 4 with eulerdamp off; results made in the earlier default
+      (2 / 4 with eulerdamp on) record it in their stored configs.
     eulerdamp: integrate joint damping implicitly (MuJoCo's default). On, MJX factorises and solves the
       mass matrix a second time every step, with the constraint forces the solver found against M alone, and
-      one solver iteration is then loose: the open-loop walk veers 7.2 deg mean in 10 s (18 walks, max 16.5).
+      one solver iteration is then loose: the open-loop walk veers off course about three times as much.
       Off (as in the public MJX OP3 model) damping is explicit, stable here since timestep x damping /
-      armature = 0.06, and one iteration walks as straight as the converged 4 / 8 solver (2.4 deg mean
-      against 3.1; benchmarks/results/2026-12-20_native_walk_accuracy_eulerdamp.md). Stored configs that
-      predate the field ran with it on (LEGACY_FIELDS).
+      armature = 0.06, and one iteration walks as straight as the converged 4 / 8 solver (docs/design.md,
+      "Solver"). Stored configs that predate the field ran with it on (LEGACY_FIELDS).
     body_contacts: trunk, head and knees collide with the floor, so a fall lands visibly (demos and
       videos). Off for training: falls end the episode by height/tilt thresholds anyway, and the
       seven extra contacts cost MJX time.
