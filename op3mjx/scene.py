@@ -127,7 +127,7 @@ class SimConfig:
       seven extra contacts cost MJX time.
     force_limit: servo torque limit (N m); 5.0 is the public model's fit, the XM430 stalls at ~4.1.
     solver: constraint solver, one of SOLVERS: "newton" (MuJoCo's default) or "cg" (conjugate gradient:
-      cheaper iterations, so it needs more of them; see benchmarks/README.md for the measured trade-off).
+      cheaper iterations, so it needs more of them; see docs/design.md for the measured trade-off).
     """
 
     timestep: float = 0.3 / 128
