@@ -297,7 +297,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preprocess", default="wavelet", choices=preprocess_lib.PREPROCESSINGS,
                    help="accelerometer-window preprocessing (default wavelet)")
     p.add_argument("--terrain", default="paper", choices=tuple(scene.TERRAIN_PRESETS), help="terrain preset")
-    p.add_argument("--num-envs", type=int, default=2048, help="parallel envs (divisible by the device count)")
+    p.add_argument("--num-envs", type=int, default=4096, help="parallel envs (divisible by the device count)")
     p.add_argument("--timesteps", type=int, help="env steps (gait steps) to train; rounded up to whole updates")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", help="run directory")

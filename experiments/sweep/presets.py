@@ -70,8 +70,8 @@ PRESETS: dict[str, Preset] = {
         algo_overrides={"ppo": _TINY, "trpo": _TINY, "a2c": _TINY},
         record="one_per_preprocess", jobs=2),
     "paper": Preset(
-        description="GPU scale: 8192 envs, 6M env steps per cell, 3 seeds, 128 held eval episodes, paper_x4",
-        small_scale=False, terrain="paper_x4", num_envs=8192, timesteps=6_000_000, seeds=(0, 1, 2),
+        description="GPU scale: 4096 envs, 6M env steps per cell, 3 seeds, 128 held eval episodes, paper_x4",
+        small_scale=False, terrain="paper_x4", num_envs=4096, timesteps=6_000_000, seeds=(0, 1, 2),
         episode_steps=50, eval_episodes=128, num_evals=20, checkpoint_every=5,
         algo_overrides={}, record="all", jobs=1),
 }

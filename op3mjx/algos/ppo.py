@@ -64,7 +64,7 @@ class PPOConfig:
     clipping_epsilon: float = 0.2
     normalize_advantage: bool = True
     reward_scaling: float = 1.0
-    unroll_length: int = 20  # env steps per env per update
+    unroll_length: int = 10  # env steps per env per update (ours, not Table 2: the rollout shape that learns)
     bootstrap_on_truncation: bool = True
     anchor_kl_cost: float = 0.0  # weight of KL(start policy || policy); 0 = off (paper)
 

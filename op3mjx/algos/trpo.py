@@ -66,7 +66,7 @@ class TRPOConfig:
     vf_minibatches: int = 4
     vf_max_grad_norm: Optional[float] = None
     reward_scaling: float = 1.0
-    unroll_length: int = 20
+    unroll_length: int = 10  # env steps per env per update (ours: the rollout shape that learns)
 
 
 # ----------------------------------------------------------------- math ---
