@@ -46,7 +46,7 @@ def sample_settings(rng: np.random.Generator, samples: int, around: dict[str, fl
 def first_fall_x(result: walk.WalkResult) -> float:
     """Trunk x (m) at the first fallen physics step, or at the end when it never fell."""
     traj = result.trajectory
-    fallen = (walk.tilt_deg(traj[:, 3:7]) > walk.FALL_TILT_DEG) | (traj[:, 2] < walk.FALL_HEIGHT)
+    fallen = (walk.tilt_deg(traj[:, 3:7]) > walk.FALL_RULES.fall_tilt_deg) | (traj[:, 2] < walk.FALL_RULES.fall_height)
     index = int(np.argmax(fallen)) if fallen.any() else -1
     return float(traj[index, 0])
 

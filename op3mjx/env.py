@@ -44,7 +44,7 @@ from brax.envs.base import Env, State
 from mujoco import mjx
 from mujoco.mjx._src import support as mjx_support  # contact_force_dim: no public MJX equivalent
 
-from op3mjx import course, cpu_linalg, gait, preprocess, scenarios, scene
+from op3mjx import course, cpu_linalg, gait, preprocess, scenarios, scene, step_terms
 from op3mjx.randomize import RandomizationConfig
 
 cpu_linalg.use_chunked_lapack_on_cpu()  # before any MJX program compiles: jaxlib 0.10's batched LAPACK can hang
@@ -387,7 +387,7 @@ class OP3Env(Env):
         return METRIC_NAMES + ((IMPACT_METRIC,) if self.scenario.impacts is not None else ())
 
     def step(self, state: State, action: jax.Array) -> State:
-        cfg, rew = self.config, self.config.reward
+        cfg = self.config
         params = self.action_to_params(action)
         period = self.default_gait.period_time
         # The episode clock comes from the physics time, which brax's AutoResetWrapper restores with
@@ -417,23 +417,12 @@ class OP3Env(Env):
         cos_tilt = 1.0 - 2.0 * (qx * qx + qy * qy)
         height = z - self.ground_height(x, data.qpos, sys)
         finish_x = self.finish_x(sys)
-        fell = (height < cfg.fall_height) | (cos_tilt < jnp.cos(jnp.deg2rad(cfg.fall_tilt_deg)))
-        success = (x >= finish_x) & ~fell & ~nonfinite
         gait_step = done_steps.astype(jnp.int32) + 1
-        timeout = (gait_step >= cfg.episode_steps) & ~success & ~fell & ~nonfinite
-        failed = fell | timeout | nonfinite
-        failed = failed & ~success
-
         progress = x - last_x
-        acc_std = jnp.std(window, axis=0)
-        terms = {
-            "forward": rew.forward * progress,
-            "lateral": -rew.lateral * jnp.abs(y),
-            "descent": -rew.descent * jnp.maximum(cfg.walking_height - height, 0.0),
-            "acc_std": -(rew.acc_std + rew.acc_std_per_m * jnp.maximum(progress, 0.0)) * jnp.mean(acc_std),
-            "fall_remaining": -rew.fall_remaining * jnp.maximum(finish_x - x, 0.0) * failed,
-            "success_bonus": rew.success * success,
-        }
+        flags, terms = step_terms.outcome(jnp, cfg, x=x, y=y, height=height, cos_tilt=cos_tilt, progress=progress,
+                                          acc_std_mean=jnp.mean(jnp.std(window, axis=0)), finish_x=finish_x,
+                                          nonfinite=nonfinite, gait_step=gait_step)
+        fell, success, timeout, failed = (flags[k] for k in ("fell", "success", "timeout", "failed"))
         reward = sum(terms.values())
         done = (failed | success).astype(jnp.float32)
         metrics = {

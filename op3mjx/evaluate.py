@@ -58,7 +58,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from op3mjx import deploy, gait, preprocess, run_io, scenarios, scene
+from op3mjx import deploy, gait, preprocess, run_io, scenarios, scene, step_terms
 from op3mjx.env import ACC_SENSOR, REWARD_TERMS, WINDOW, EnvConfig, OP3Env
 from op3mjx.export import env_config_from_dict
 from op3mjx.randomize import RandomizationConfig
@@ -204,7 +204,6 @@ def run_episode(policy: deploy.Policy, model: mujoco.MjModel, config: EnvConfig,
     observes, not the rewards or metrics."""
     terrain = scene.get_terrain(config.terrain)
     num_steps = num_steps or config.episode_steps
-    rew = config.reward
     turn = scenarios.get_scenario(config.scenario).turn_angle_deg
     data = mujoco.MjData(model)
     data.qpos[:] = model.key("stand").qpos
@@ -257,20 +256,14 @@ def run_episode(policy: deploy.Policy, model: mujoco.MjModel, config: EnvConfig,
         x, y, z = (float(v) for v in data.qpos[:3])
         qx, qy = float(data.qpos[4]), float(data.qpos[5])
         height = z - float(terrain.height_at(x))
-        fell = height < config.fall_height or (1.0 - 2.0 * (qx * qx + qy * qy)) < math.cos(
-            math.radians(config.fall_tilt_deg))
-        success = x >= terrain.finish_x and not fell and not nonfinite
-        timeout = step + 1 >= config.episode_steps and not (success or fell or nonfinite)
-        failed = (fell or timeout or nonfinite) and not success
         progress = x - last_x
-        terms = {
-            "forward": rew.forward * progress,
-            "lateral": -rew.lateral * abs(y),
-            "descent": -rew.descent * max(config.walking_height - height, 0.0),
-            "acc_std": -(rew.acc_std + rew.acc_std_per_m * max(progress, 0.0)) * float(np.mean(np.std(window, axis=0))),
-            "fall_remaining": -rew.fall_remaining * max(terrain.finish_x - x, 0.0) * failed,
-            "success_bonus": rew.success * success,
-        }
+        flags, terms = step_terms.outcome(
+            np, config, x=np.float64(x), y=np.float64(y), height=np.float64(height),
+            cos_tilt=np.float64(1.0 - 2.0 * (qx * qx + qy * qy)), progress=np.float64(progress),
+            acc_std_mean=float(np.mean(np.std(window, axis=0))), finish_x=terrain.finish_x,
+            nonfinite=np.bool_(nonfinite), gait_step=step + 1)
+        fell, success, timeout, failed = (bool(flags[k]) for k in ("fell", "success", "timeout", "failed"))
+        terms = {k: float(v) for k, v in terms.items()}
         reward = sum(terms.values())
         ep.ret += reward if math.isfinite(reward) else 0.0
         for k, v in terms.items():

@@ -139,7 +139,10 @@ def finite_float(text: str) -> float:
 
 def finite_floats(text: str) -> tuple[float, ...]:
     """argparse `type=` of a comma-separated list of floats (`0.5,1.5`), each finite (`finite_float`)."""
-    return tuple(finite_float(v.strip()) for v in text.split(",") if v.strip())
+    try:
+        return tuple(finite_float(v.strip()) for v in text.split(",") if v.strip())
+    except argparse.ArgumentTypeError as err:
+        raise argparse.ArgumentTypeError(f"expected comma-separated finite numbers, got {text!r} ({err})") from None
 
 
 def from_dict(cls: type, data: dict, name: str = "") -> Any:

@@ -19,11 +19,11 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from op3mjx import gait, run_io, scene
+from op3mjx import gait, run_io, scene, step_terms
+from op3mjx.env import EnvConfig
 from op3mjx.typed_config import finite_float
 
-FALL_HEIGHT = 0.15     # m, trunk origin above the ground below it, under which the robot has fallen
-FALL_TILT_DEG = 45.0   # deg, trunk tilt from vertical beyond which the robot has fallen
+FALL_RULES = EnvConfig()  # the env's fall thresholds (fall_height m, fall_tilt_deg deg), judged as the env does
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,7 +112,9 @@ def walk(terrain: str | scene.TerrainConfig = "flat", seconds: float = 10.0, ste
     pos, quat = trajectory[:, :3], trajectory[:, 3:7]
     tilts = tilt_deg(quat)
     above_ground = pos[:, 2] - terrain.height_at(pos[:, 0])
-    fallen = (above_ground < FALL_HEIGHT) | (tilts > FALL_TILT_DEG) | ~np.isfinite(pos).all(axis=1)
+    nonfinite = ~np.isfinite(pos).all(axis=1)
+    fallen = step_terms.termination(np, FALL_RULES, x=pos[:, 0], height=above_ground, cos_tilt=np.cos(np.radians(tilts)),
+                                    finish_x=terrain.finish_x, nonfinite=nonfinite, gait_step=0)["fell"] | nonfinite
     crossed = pos[:, 0] >= terrain.finish_x
     first_cross = int(np.argmax(crossed)) if crossed.any() else None
     fell_before = fallen[: first_cross + 1].any() if first_cross is not None else fallen.any()

@@ -72,7 +72,7 @@ def _standing_acc(amplitude: float | None, key) -> tuple[np.ndarray, float]:
     def run(key):
         data = jax.jit(mjx.forward)(env.sys, mjx.make_data(env.sys).replace(qpos=env._stand_qpos))
         signal = scenarios.draw_vibration(vib, key) if vib else None
-        data, window, _ = env._simulate(data, ctrl, signal)
+        data, window, _ = env._simulate(env.sys, data, ctrl, signal)
         return window, data.qpos
 
     window, qpos = run(key)

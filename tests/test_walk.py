@@ -150,7 +150,7 @@ def test_mjx_matches_native_mujoco():
     assert np.isfinite(traj).all()
     assert np.abs(traj[:one_s, :3] - native.trajectory[:one_s, :3]).max() < 0.01
     mjx_distance = traj[-1, 0] - traj[0, 0]
-    assert traj[:, 2].min() > walk.FALL_HEIGHT
+    assert traj[:, 2].min() > walk.FALL_RULES.fall_height
     assert abs(mjx_distance - native.distance_m) < 0.25 * native.distance_m
 
 
