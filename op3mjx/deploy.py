@@ -21,6 +21,9 @@ P3 = 3T/4; see `policy.timing`), call `act` with
                 `policy.observes_gait_step`) the index k of the step about to start: 0 at the first
                 `act` after the march in place, +1 per call.
 
+A policy with memory (`policy.memory_windows` K > 1) also sees the features of the K-1 windows before: pass
+the previous `GaitCommand` as `current_gait` (it carries them in `history`), None at an episode's start.
+
 It returns a `GaitCommand`: the deterministic action, the next six gait parameters in our units
 (`values`, `params`), all 18 generator parameters (`gait`, SI), and the ROBOTIS op3_walking_module
 WalkingParam message fields in that module's units (`walking_param`; the mapping is documented in
@@ -46,8 +49,10 @@ policy.json, schema version 1 (all lengths m, angles rad, times s, accelerations
                       `count` informational) or "identity"
     observation       size; clip (every entry clipped to [-clip, clip] after non-finite -> 0);
                       segments [{name, offset, size}]: features (the preprocessing output),
-                      previous_action (clipped to [-1, 1]), swing_flag (+1 / -1), optionally
-                      gait_step (2 k / episode_steps - 1; the segment states episode_steps)
+                      [feature_history: the K-1 earlier windows' features, newest first, zeros before
+                      the first; the segment states windows = K-1], previous_action (clipped to [-1, 1]),
+                      swing_flag (+1 / -1), optionally gait_step (2 k / episode_steps - 1; the segment
+                      states episode_steps)
     preprocessing     name (raw|wavelet|fuzzy_a|fuzzy_b), params {field: value} of its dataclass in
                       op3mjx.preprocess, output_size
     window            length 128, axes [x, y, z], units "m/s^2", sensor, sample_period_s
@@ -119,6 +124,8 @@ class GaitCommand:
     gait           all 18 walking-generator parameters, SI (GaitParams field names)
     walking_param  ROBOTIS WalkingParam message fields in the module's units (`op3mjx.walking_param`)
     observation    the observation vector the network saw (after clipping, before normalisation)
+    history        (K - 1, features) the feature history for the next `act` (a policy with memory_windows K;
+                   passing this command as `current_gait` carries it), newest first; (0, features) for K = 1
     """
 
     action: np.ndarray
@@ -127,6 +134,7 @@ class GaitCommand:
     gait: dict[str, float]
     walking_param: dict[str, Any]
     observation: np.ndarray = dataclasses.field(repr=False)
+    history: np.ndarray = dataclasses.field(repr=False, default_factory=lambda: np.zeros((0, 0), np.float32))
 
     @property
     def params(self) -> dict[str, float]:
@@ -296,22 +304,32 @@ class Policy:
         self.obs_size = s.get("observation.size", int)
         self.obs_clip = float(s.get("observation.clip", float))
         segments = s.get("observation.segments", list)
-        self.observes_gait_step = len(segments) == 4
+        named = {g.get("name"): g for g in segments if isinstance(g, dict)}
+        self.observes_gait_step = "gait_step" in named
         self.episode_steps = None  # the gait_step segment's scale (op3mjx.env.gait_step_feature)
-        expected = [("features", 0, self.feature_size), ("previous_action", self.feature_size, self.action_size),
-                    ("swing_flag", self.feature_size + self.action_size, 1)]
+        self.memory_windows = 1  # windows whose features the observation holds (feature_history: K - 1 more)
+        if "feature_history" in named:
+            self.memory_windows = named["feature_history"].get("windows", 0) + 1
+            if not (_is_kind(self.memory_windows, int) and self.memory_windows >= 2):
+                raise _fail(where, "observation segment feature_history needs a positive integer 'windows'")
+        history = self.feature_size * (self.memory_windows - 1)
+        expected = [("features", 0, self.feature_size)]
+        if history:
+            expected.append(("feature_history", self.feature_size, history))
+        expected += [("previous_action", self.feature_size + history, self.action_size),
+                     ("swing_flag", self.feature_size + history + self.action_size, 1)]
         if self.observes_gait_step:
-            expected.append(("gait_step", self.feature_size + self.action_size + 1, 1))
-            self.episode_steps = segments[3].get("episode_steps") if isinstance(segments[3], dict) else None
+            expected.append(("gait_step", self.feature_size + history + self.action_size + 1, 1))
+            self.episode_steps = named["gait_step"].get("episode_steps")
             if not (_is_kind(self.episode_steps, int) and self.episode_steps > 0):
-                raise _fail(where, "observation.segments[3] (gait_step) needs a positive integer 'episode_steps'")
+                raise _fail(where, "observation segment gait_step needs a positive integer 'episode_steps'")
         got = [(g.get("name"), g.get("offset"), g.get("size")) if isinstance(g, dict) else g for g in segments]
         if got != [tuple(e) for e in expected]:
             raise _fail(where, f"observation.segments {got} must be {expected}")
         if self.obs_size != expected[-1][1] + 1:
             raise _fail(where, f"observation.size {self.obs_size} != the segments' total {expected[-1][1] + 1} "
-                               f"(features {self.feature_size} + previous action {self.action_size} + swing flag 1"
-                               + (" + gait step 1)" if self.observes_gait_step else ")"))
+                               f"(features {self.feature_size} x {self.memory_windows} windows + previous action "
+                               f"{self.action_size} + swing flag 1" + (" + gait step 1)" if self.observes_gait_step else ")"))
 
         # Network.
         if s.get("network.type", str) != "mlp":
@@ -450,9 +468,14 @@ class Policy:
                              f"act), got {gait_step!r}")
         return [2.0 * gait_step / self.episode_steps - 1.0]
 
-    def observation(self, window, previous_action=None, swing_flag=1.0, gait_step=None) -> np.ndarray:
-        """The env's observation: preprocess(window) ++ clip(previous_action) ++ swing flag [++ gait step
-        entry], clipped."""
+    def empty_history(self) -> np.ndarray:
+        """(K - 1, features) zeros: the feature history before the first window of an episode."""
+        return np.zeros((self.memory_windows - 1, self.feature_size), np.float32)
+
+    def observation(self, window, previous_action=None, swing_flag=1.0, gait_step=None,
+                    history=None) -> np.ndarray:
+        """The env's observation: preprocess(window) [++ history, the K-1 earlier windows' features, newest
+        first; None: zeros] ++ clip(previous_action) ++ swing flag [++ gait step entry], clipped."""
         window = np.asarray(window, np.float32)
         if window.shape != (self.window_length, preprocess.NUM_AXES):
             raise ValueError(f"window must have shape ({self.window_length}, {preprocess.NUM_AXES}) "
@@ -462,7 +485,11 @@ class Policy:
             raise ValueError(f"previous_action must have shape ({self.action_size},), got {prev.shape}")
         prev = np.clip(np.nan_to_num(prev), -1.0, 1.0).astype(np.float32)
         features = np.asarray(self.preprocessor(window), np.float32)
-        obs = np.concatenate([features, prev, np.array([self._swing_flag(swing_flag)]
+        history = self.empty_history() if history is None else np.asarray(history, np.float32)
+        if history.shape != (self.memory_windows - 1, self.feature_size):
+            raise ValueError(f"history must have shape ({self.memory_windows - 1}, {self.feature_size}), "
+                             f"got {history.shape}")
+        obs = np.concatenate([features, history.reshape(-1), prev, np.array([self._swing_flag(swing_flag)]
                                                       + self._gait_step_entry(gait_step), np.float32)])
         obs = np.where(np.isfinite(obs), obs, 0.0)
         return np.clip(obs, -self.obs_clip, self.obs_clip).astype(np.float32)
@@ -490,9 +517,14 @@ class Policy:
         values = self.action_to_values(action)
         gait = dict(self.base_gait)
         gait.update({n: float(v) for n, v in zip(self.names, values)})
+        history = self.empty_history()
+        if observation is not None and len(history):  # the features this observation held, for the next one
+            features = np.asarray(observation[:self.feature_size * self.memory_windows], np.float32)
+            history = features.reshape(self.memory_windows, self.feature_size)[:-1]
         return GaitCommand(action=action, values=values, names=self.names, gait=gait,
                            walking_param=walking_param.from_gait(gait),
-                           observation=np.zeros(0, np.float32) if observation is None else observation)
+                           observation=np.zeros(0, np.float32) if observation is None else observation,
+                           history=history)
 
     def act(self, window, current_gait=None, swing_flag=1.0, *, previous_action=None,
             gait_step=None) -> GaitCommand:
@@ -503,7 +535,8 @@ class Policy:
         """
         prev = np.asarray(previous_action, np.float64) if previous_action is not None \
             else self._previous_action(current_gait)
-        obs = self.observation(window, prev, swing_flag, gait_step)
+        history = current_gait.history if isinstance(current_gait, GaitCommand) else None
+        obs = self.observation(window, prev, swing_flag, gait_step, history)
         return self.command(self.action(obs), obs)
 
     def default_command(self) -> GaitCommand:

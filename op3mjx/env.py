@@ -22,6 +22,8 @@ step starts at P1, -1 at P3), clipped to [-obs_clip, obs_clip]. This is the stud
 no position or time: the same window can come from any point of the course. `observe_gait_step=True`
 appends the episode clock (`gait_step_feature`), which lets a policy time its climb steps on a fixed
 course (experiments/oracle_gait_search.py: timed climb steps cross paper_x4, a constant gait does not).
+`memory_windows=K` (beyond the paper: a memory, as blind stair climbing needed in Siekmann et al. 2021) puts
+the features of the K-1 earlier windows, newest first, after the current ones (zeros before the first).
 
 Scenarios (`EnvConfig.scenario`, see `op3mjx.scenarios`): the vibrating platform's position and velocity
 are prescribed before every physics step; balls are parked at the start of a gait step when their flight
@@ -51,6 +53,7 @@ cpu_linalg.use_chunked_lapack_on_cpu()  # before any MJX program compiles: jaxli
 
 ACC_SENSOR = "imu_acc"
 WINDOW = 128  # accelerometer samples per gait step
+MAX_MEMORY_WINDOWS = 16  # EnvConfig.memory_windows' limit
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,6 +97,7 @@ class EnvConfig:
     fall_tilt_deg: float = 45.0     # trunk tilt beyond which it has fallen
     obs_clip: float = 5.0           # observations are clipped to [-obs_clip, obs_clip]
     observe_gait_step: bool = False  # append the episode clock (see `gait_step_feature`) to the observation
+    memory_windows: int = 1         # windows whose features the observation holds (1: the paper's; K: + K-1 earlier)
     reward: RewardConfig = RewardConfig()
     sim: scene.SimConfig = scene.SimConfig()
     scenario: str | scenarios.ScenarioConfig = scenarios.DEFAULT_SCENARIO  # a name in scenarios.SCENARIOS
@@ -110,7 +114,8 @@ class EnvConfig:
         if self.preprocess not in preprocess.PREPROCESSINGS:
             raise ValueError(f"unknown preprocessing {self.preprocess!r}; valid: {', '.join(preprocess.PREPROCESSINGS)}")
         if (self.episode_steps < 1 or self.obs_clip <= 0 or not 0 < self.fall_height < self.walking_height
-                or not isinstance(self.observe_gait_step, bool)):
+                or not isinstance(self.observe_gait_step, bool)
+                or not (isinstance(self.memory_windows, int) and 1 <= self.memory_windows <= MAX_MEMORY_WINDOWS)):
             raise ValueError(f"invalid EnvConfig: {self}")
         lo, hi = gait.POLICY_PARAM_BOUNDS["x_move"]
         if not lo <= self.step_length <= hi:
@@ -333,15 +338,29 @@ class OP3Env(Env):
         noise = self.config.randomization.imu_noise_std * jax.random.normal(key, window.shape)
         return window + info["imu_bias"] + noise
 
-    def _observe(self, window: jax.Array, action: jax.Array, phase: jax.Array, gait_step: jax.Array) -> jax.Array:
-        """preprocess(window) ++ clip(action) ++ swing flag (+1 at P1, -1 at P3) [++ gait_step_feature]."""
+    def _observe(self, window: jax.Array, action: jax.Array, phase: jax.Array, gait_step: jax.Array,
+                 history: jax.Array | None = None) -> jax.Array:
+        """preprocess(window) [++ history: the K-1 earlier windows' observed features, (K-1, features), newest
+        first] ++ clip(action) ++ swing flag (+1 at P1, -1 at P3) [++ gait_step_feature], clipped."""
         swing_flag = jnp.where(phase < 0.5 * self.default_gait.period_time, 1.0, -1.0)
-        parts = [self.preprocessor(window), jnp.clip(action, -1.0, 1.0), swing_flag[None]]
+        parts = [self.preprocessor(window)]
+        if self.config.memory_windows > 1:
+            parts.append(history.reshape(-1))
+        parts += [jnp.clip(action, -1.0, 1.0), swing_flag[None]]
         if self.config.observe_gait_step:
             parts.append(gait_step_feature(gait_step, self.config.episode_steps)[None])
         obs = jnp.concatenate(parts)
         obs = jnp.where(jnp.isfinite(obs), obs, 0.0)
         return jnp.clip(obs, -self.config.obs_clip, self.config.obs_clip)
+
+    def _observe_into(self, info: dict, window: jax.Array, action: jax.Array) -> jax.Array:
+        """The observation after `window` (sensed first when the IMU is randomised), and, with memory, info's
+        `feature_history` moved on by it: the features as observed (clipped), as `op3mjx.deploy` keeps them."""
+        obs = self._observe(window, action, info["phase"], info["gait_step"], info.get("feature_history"))
+        if self.config.memory_windows > 1:
+            size = self.preprocessor.output_size
+            info["feature_history"] = obs[:size * self.config.memory_windows].reshape(-1, size)[:-1]
+        return obs
 
     # ----- the env API -----
     def reset(self, rng: jax.Array) -> State:
@@ -377,8 +396,9 @@ class OP3Env(Env):
         info = {"rng": rng, "phase": phase, "gait_step": jnp.zeros((), jnp.int32),
                 "gait": gait.policy_params(self.default_gait), "start_x": start_x, "last_x": data.qpos[0],
                 "acc_window": window, **extra}
-        obs = self._observe(self._sensed(window, info, k_noise) if self._imu else window, action, phase,
-                            info["gait_step"])
+        if earlier := self.config.memory_windows - 1:  # no earlier windows at the start: zeros
+            info["feature_history"] = jnp.zeros((earlier, self.preprocessor.output_size))
+        obs = self._observe_into(info, self._sensed(window, info, k_noise) if self._imu else window, action)
         return State(data, obs, jnp.zeros(()), jnp.zeros(()), metrics, info)
 
     @property
@@ -446,15 +466,15 @@ class OP3Env(Env):
             level = course.next_level(info["course_level"], success, fell_early, cfg.course.levels,
                                       jax.random.fold_in(k_launch, 1))
             info["course_level"] = jnp.where(done > 0, level, info["course_level"])
-        obs = self._observe(self._sensed(window, info, k_noise) if self._imu else window, clipped, phase, gait_step)
+        obs = self._observe_into(info, self._sensed(window, info, k_noise) if self._imu else window, clipped)
         return state.replace(pipeline_state=data, obs=obs, reward=jnp.where(jnp.isfinite(reward), reward, 0.0),
                              done=done, metrics=metrics, info=info)
 
 
 def observation_size(config: EnvConfig) -> int:
-    """Length of the observation: features + previous action (6) + swing flag [+ gait step]."""
+    """Length of the observation: K windows' features + previous action (6) + swing flag [+ gait step]."""
     features = preprocess.make_preprocessor(config.preprocess, **dict(config.preprocess_params)).output_size
-    return features + len(gait.POLICY_PARAM_NAMES) + 1 + int(config.observe_gait_step)
+    return config.memory_windows * features + len(gait.POLICY_PARAM_NAMES) + 1 + int(config.observe_gait_step)
 
 
 def gait_step_feature(gait_step, episode_steps: int):

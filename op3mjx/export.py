@@ -181,6 +181,8 @@ def build_spec(env_config: EnvConfig, layers, normalizer, activation: str, algo:
     names = list(gait.POLICY_PARAM_NAMES)
     action_size = len(names)
     feature_size = pre.output_size
+    earlier = env_config.memory_windows - 1  # windows of feature history
+    history = earlier * feature_size
     obs_size = observation_size(env_config)
 
     base = gait.GaitParams.default().replace(x_move=np.float32(env_config.step_length))
@@ -220,16 +222,20 @@ def build_spec(env_config: EnvConfig, layers, normalizer, activation: str, algo:
             "size": obs_size,
             "clip": float(env_config.obs_clip),
             "nonfinite_to": 0.0,
-            "order": "features ++ previous_action ++ swing_flag [++ gait_step]; non-finite entries -> 0; all "
+            "order": "features [++ feature_history] ++ previous_action ++ swing_flag [++ gait_step]; non-finite "
+                     "entries -> 0; all "
                      "clipped to [-clip, clip]",
             "segments": [
                 {"name": "features", "offset": 0, "size": feature_size,
                  "source": f"preprocessing '{env_config.preprocess}' of the accelerometer window"},
-                {"name": "previous_action", "offset": feature_size, "size": action_size, "clip": [-1.0, 1.0],
+            ] + ([{"name": "feature_history", "offset": feature_size, "size": history, "windows": earlier,
+                   "source": "the features of the windows before, newest first (zeros before the first)"}]
+                 if earlier else []) + [
+                {"name": "previous_action", "offset": feature_size + history, "size": action_size, "clip": [-1.0, 1.0],
                  "source": "the action in force during the window (0 = default gait after the start)"},
-                {"name": "swing_flag", "offset": feature_size + action_size, "size": 1,
+                {"name": "swing_flag", "offset": feature_size + history + action_size, "size": 1,
                  "source": "+1 if the step about to start begins at P1 (phase < T/2), -1 if at P3"},
-            ] + ([{"name": "gait_step", "offset": feature_size + action_size + 1, "size": 1,
+            ] + ([{"name": "gait_step", "offset": feature_size + history + action_size + 1, "size": 1,
                    "episode_steps": env_config.episode_steps,
                    "source": "2 k / episode_steps - 1 for the k-th gait step about to start (k = 0 at the "
                              "first act after the march in place)"}] if env_config.observe_gait_step else []),
