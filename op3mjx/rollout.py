@@ -45,9 +45,12 @@ class EvalResult:
     records: dict[str, np.ndarray] | None = None
     extra: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)  # scenario metrics, per-episode sums
 
-    def summary(self) -> dict[str, float]:
-        """Means over episodes (acc std per axis and their average, as in the study's tables)."""
+    def summary(self) -> dict[str, float | None]:
+        """Means over episodes (acc std per axis and their average, as in the study's tables); the
+        success_acc_std_* keys: the same over the successful episodes alone (m/s^2), None when none succeeded."""
         acc = self.acc_std.mean(axis=0)
+        walked = np.asarray(self.success, bool)
+        walked_acc = self.acc_std[walked].mean(axis=0) if walked.any() else np.full(3, np.nan)
         out = {
             "episodes": int(len(self.returns)),
             "success_rate": float(self.success.mean()),
@@ -58,6 +61,8 @@ class EvalResult:
             "mean_length_steps": float(self.length.mean()),
             "acc_std_x": float(acc[0]), "acc_std_y": float(acc[1]), "acc_std_z": float(acc[2]),
             "acc_std_avg": float(acc.mean()),
+            **{f"success_acc_std_{axis}": float(v) if walked.any() else None
+               for axis, v in zip(("x", "y", "z", "avg"), (*walked_acc, walked_acc.mean()))},
         }
         out.update({f"reward_{k}": float(v.mean()) for k, v in self.terms.items()})
         out.update({f"mean_{k}": float(v.mean()) for k, v in self.extra.items()})
