@@ -2,8 +2,9 @@
 
     python -m experiments.figures SWEEP_DIR      # (re)draws SWEEP_DIR/figures/*.png
 
-reward_curves.png      training return over env steps per cell (the study's Figure 10), from each cell's
-                       metrics.csv (mean return of the training episodes that ended in each report)
+learning_curves_<algo>.png  success rate and mean return of the training episodes against env steps and
+                       wall-clock per cell, one line per seed (the study's Figure 10), from each cell's
+                       metrics.csv (`experiments.learning_curves.read_curve`)
 acc_<prep>.png         trunk acceleration x / y / z over evaluation episode 0 before training (the default
                        gait) and after training with that preprocessing (Figures 11-20; Figure 15 = before,
                        Figures 16-20 = after): the 128-sample windows of the episode's steps, concatenated,
@@ -32,6 +33,7 @@ import numpy as np  # noqa: E402
 
 from experiments import paper_results as paper  # noqa: E402
 from experiments import tables  # noqa: E402
+from experiments.learning_curves import read_curve  # noqa: E402
 from op3mjx import run_io  # noqa: E402
 
 DT = 0.3 / 128  # s between accelerometer samples (one physics step)
@@ -87,52 +89,58 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def _read_metrics(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    import csv
-    xs, ys = [], []
-    if not path.is_file():
-        return np.array([]), np.array([])
-    with open(path, newline="", encoding="utf-8") as f:
-        for row in csv.DictReader(f):
-            try:
-                x, y = float(row["env_steps"]), float(row["episode_return"])
-            except (KeyError, TypeError, ValueError):
-                continue
-            if math.isfinite(y):
-                xs.append(x)
-                ys.append(y)
-    return np.array(xs), np.array(ys)
-
-
-def reward_curves(out: Path, rows: Sequence[Mapping[str, Any]], baseline: Mapping | None) -> Path:
+def learning_curve_figures(out: Path, rows: Sequence[Mapping[str, Any]], baseline: Mapping | None,
+                           success_target: float | None = None) -> list[Path]:
+    """learning_curves_<algo>.png: success and return of the training episodes against env steps and against
+    wall-clock (s, compiles included, a resumed cell's sessions added up; `learning_curves.read_curve`), one
+    line per seed, coloured by preprocessing (the study's Figure 10). The success plots draw `success_target`,
+    the return plots the default gait's mean return on the held episodes."""
     cells = [r for r in rows if not tables.is_baseline(r)]
-    algos = [a for a in paper.ALGOS if any(r["algo"] == a for r in cells)] or ["-"]
-    fig, axes = plt.subplots(1, len(algos), figsize=(5.2 * len(algos), 4.2), sharey=True, squeeze=False)
-    for ax, algo in zip(axes[0], algos):
-        plotted = set()
+    algos = [a for a in paper.ALGOS if any(r["algo"] == a for r in cells)]
+    algos += sorted({r["algo"] for r in cells} - set(algos))
+    paths = []
+    for algo in algos:
+        fig, axes = plt.subplots(2, 2, figsize=(11, 7.5), sharey="row", squeeze=False)
+        plotted, without = set(), []
         for r in cells:
             if r["algo"] != algo:
                 continue
-            x, y = _read_metrics(out / r["run_dir"] / "metrics.csv")
-            if not len(x):
+            try:
+                curve = read_curve(out / r["run_dir"])
+            except (FileNotFoundError, ValueError):  # no metrics.csv, or no training episode ended yet
+                without.append(f"{r['preprocess']} s{r['seed']}")
                 continue
             prep = r["preprocess"]
             label = paper.METHOD_LABELS.get(prep, prep) if prep not in plotted else None
             plotted.add(prep)
-            ax.plot(x, y, "o-", ms=3, lw=1.2, color=PREP_COLOURS.get(prep), label=label)
-        if baseline is not None and baseline.get("mean_return") is not None:
-            ax.axhline(baseline["mean_return"], color="k", ls="--", lw=1, label="default gait (eval)")
-        ax.set_title(f"{paper.ALGO_LABELS.get(algo, algo)}")
-        ax.set_xlabel("env steps (gait steps of 0.3 s)")
-        ax.grid(alpha=0.3)
-        if plotted or baseline is not None:
-            ax.legend(fontsize=8, title="preprocessing (one line per seed)", title_fontsize=8)
+            for col, x in enumerate(("env_steps", "wall_s")):
+                for row, y in enumerate(("success_rate", "episode_return")):
+                    axes[row][col].plot(curve[x], curve[y], ".-", ms=3, lw=1.0, color=PREP_COLOURS.get(prep),
+                                        label=label if (row, col) == (0, 0) else None)
+        for col, xlabel in enumerate(("env steps (gait steps of 0.3 s)", "wall-clock [s], compiles included")):
+            axes[1][col].set_xlabel(xlabel)
+            if success_target is not None:
+                axes[0][col].axhline(success_target, color="gray", ls="--", lw=0.8,
+                                     label=f"success target {success_target:g}" if col == 0 else None)
+            if baseline is not None and baseline.get("mean_return") is not None:
+                axes[1][col].axhline(baseline["mean_return"], color="k", ls="--", lw=1,
+                                     label="default gait (held episodes)" if col == 0 else None)
+            for row in range(2):
+                axes[row][col].grid(alpha=0.3)
+        axes[0][0].set_ylim(-0.02, 1.02)
+        axes[0][0].set_ylabel("success rate of the training episodes [-]")
+        axes[1][0].set_ylabel("mean return of the training episodes")
+        for row in range(2):
+            if axes[row][0].get_legend_handles_labels()[0]:
+                axes[row][0].legend(fontsize=8, title="one line per seed" if row == 0 else None, title_fontsize=8)
         if not plotted:
-            ax.text(0.5, 0.5, "no training episode ended yet", transform=ax.transAxes, ha="center")
-    axes[0][0].set_ylabel("mean return of the training episodes")
-    fig.suptitle("Reward during training (cf. the study's Figure 10)")
-    fig.tight_layout()
-    return _save(fig, out / "figures" / "reward_curves.png")
+            axes[0][0].text(0.5, 0.5, "no training episode ended yet", transform=axes[0][0].transAxes, ha="center")
+        note = f"\nno training curve yet: {', '.join(without)}" if without else ""
+        fig.suptitle(f"{paper.ALGO_LABELS.get(algo, algo)}: success and return during training "
+                     f"(cf. the study's Figure 10){note}")
+        fig.tight_layout()
+        paths.append(_save(fig, out / "figures" / f"learning_curves_{algo}.png"))
+    return paths
 
 
 def _record_cells(out: Path, config: Mapping) -> list[dict]:
@@ -277,15 +285,17 @@ def acc_std_figure(out: Path, rows: Sequence[Mapping[str, Any]], baseline: Mappi
     return _save(fig, out / "figures" / "acc_std_avg.png")
 
 
-def make_figures(out: str | Path, rows: Sequence[Mapping[str, Any]], config: Mapping) -> list[Path]:
-    """Every figure of the sweep in `out` (rows: summary.csv's; config: the sweep's config.json)."""
+def make_figures(out: str | Path, rows: Sequence[Mapping[str, Any]], config: Mapping,
+                 success_target: float | None = tables.DEFAULT_SUCCESS_TARGET) -> list[Path]:
+    """Every figure of the sweep in `out` (rows: summary.csv's; config: the sweep's config.json; success_target:
+    the line drawn on the learning curves' success plots, None for none)."""
     out = Path(out)
     baselines = [r for r in rows if tables.is_baseline(r)]
     baseline = baselines[0] if baselines else None
     before = _load_records(out / "records" / "default_gait.npz")
     trained = _record_cells(out, config)
     preps = [p for p in paper.PREPROCESSINGS if p in config.get("grid", {}).get("preprocess", paper.PREPROCESSINGS)]
-    paths = [reward_curves(out, rows, baseline)]
+    paths = learning_curve_figures(out, rows, baseline, success_target)
     paths += acc_figures(out, before, trained, preps)
     g = gait_figure(out, before, trained)
     if g is not None:

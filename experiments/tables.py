@@ -18,10 +18,18 @@ each with an expected direction. "reproduced": every comparison significant in t
 needed cell is missing from the sweep). "TRPO + fuzzy B is among the best" means in the best quarter
 (top k = ceil(cells/4) = 3 of 12): reproduced when fewer than k other cells are not significantly
 higher (it is surely in the top k), not reproduced when at least k cells are significantly lower.
+
+Walking. A cell walks when its success rate on the held episodes (mean over seeds) is at least the success
+target (DEFAULT_SUCCESS_TARGET, `--success-target`); summary.md names every cell below it with its success
+rate, and each claim's verdict says whether the cells it compares walk ("among walking policies", or
+"policies do not walk: ..."): the study compares controllers that cross the staircase, so only a verdict
+among walking policies speaks to its claims. Next to the Average column, the Average over the successful
+episodes alone (each seed's mean over its successful episodes, then mean ± CI over the seeds that have one).
 """
 
 from __future__ import annotations
 
+import argparse
 import csv
 import dataclasses
 import io
@@ -37,16 +45,21 @@ from op3mjx.run_io import atomic_write_text
 BASELINE_ALGO = "default_gait"  # summary.csv's algo for the untrained default gait (action 0)
 BASELINE_PREPROCESS = "none"
 ACC_COLUMNS = ("acc_std_x", "acc_std_y", "acc_std_z", "acc_std_avg")
+# the same over the successful episodes alone; empty where none succeeded, or in a cell evaluated before
+# EvalResult.summary wrote them (then the success rate tells the two apart)
+SUCCESS_ACC_COLUMNS = ("success_acc_std_x", "success_acc_std_y", "success_acc_std_z", "success_acc_std_avg")
+EVAL_COLUMNS = (*ACC_COLUMNS, *SUCCESS_ACC_COLUMNS, "success_rate", "fall_rate", "mean_return", "mean_distance_m",
+                "mean_length_steps")  # a row's numbers from its evaluation summary (EvalResult.summary's keys)
 SUMMARY_COLUMNS = (
-    "algo", "preprocess", "seed", *ACC_COLUMNS, "success_rate", "fall_rate", "mean_return", "mean_distance_m",
-    "mean_length_steps", "training_time_s", "env_steps", "env_steps_per_s", "eval_episodes", "eval_seed",
-    "terrain", "run_dir", "device",
+    "algo", "preprocess", "seed", *EVAL_COLUMNS, "training_time_s", "env_steps", "env_steps_per_s", "eval_episodes",
+    "eval_seed", "terrain", "run_dir", "device",
 )
 NUMERIC_COLUMNS = tuple(c for c in SUMMARY_COLUMNS if c not in ("algo", "preprocess", "run_dir", "terrain", "device"))
 # extra columns of the markdown tables (the paper has none of these): (column, header, digits)
 EXTRA_COLUMNS = (("success_rate", "Success rate", 2), ("mean_return", "Mean return", 2),
                  ("mean_distance_m", "Distance (m)", 3), ("training_time_s", "Training time (s)", 0))
 CONFIDENCE = 0.95
+DEFAULT_SUCCESS_TARGET = 0.8  # a cell walks when its success rate (mean over seeds) is at least this
 
 
 # ------------------------------------------------------------------------------------------- csv ---
@@ -174,19 +187,44 @@ def is_baseline(row: Mapping[str, Any]) -> bool:
     return row.get("algo") == BASELINE_ALGO
 
 
+def aggregate_cell(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """One cell's seeds: {'n': seeds, 'seeds': [...], 'seeds_with_success': seeds with a successful episode,
+    column: Estimate over the seeds that have it}."""
+    agg: dict[str, Any] = {"n": len(rows), "seeds": sorted(r.get("seed") for r in rows),
+                           "seeds_with_success": sum((r.get("success_rate") or 0.0) > 0.0 for r in rows)}
+    for col in NUMERIC_COLUMNS:
+        agg[col] = Estimate.of([r.get(col) for r in rows])
+    return agg
+
+
 def aggregate(rows: Iterable[Mapping[str, Any]]) -> dict[tuple[str, str], dict[str, Any]]:
-    """{(algo, preprocess): {'n': seeds, 'seeds': [...], column: Estimate}} over the trained cells."""
+    """{(algo, preprocess): aggregate_cell of its rows} over the trained cells."""
     groups: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
     for row in rows:
         if not is_baseline(row):
             groups.setdefault((row["algo"], row["preprocess"]), []).append(row)
-    out = {}
-    for key, rs in groups.items():
-        agg: dict[str, Any] = {"n": len(rs), "seeds": sorted(r.get("seed") for r in rs)}
-        for col in NUMERIC_COLUMNS:
-            agg[col] = Estimate.of([r.get(col) for r in rs])
-        out[key] = agg
-    return out
+    return {key: aggregate_cell(rs) for key, rs in groups.items()}
+
+
+def walks(agg: Mapping[str, Any], success_target: float) -> bool:
+    """Does the cell walk: its success rate, mean over seeds, at least `success_target`?"""
+    est = agg.get("success_rate")
+    return est is not None and est.mean >= success_target
+
+
+def success_acc_text(agg: Mapping[str, Any], digits: int = 3) -> str:
+    """The cell's Average acc std over its successful episodes alone: mean ± CI over the seeds with one;
+    'no success' where no episode of any seed succeeded; 'not recorded' for cells evaluated before it was
+    kept (EvalResult.summary's success_acc_std_*)."""
+    est = agg.get("success_acc_std_avg")
+    if agg.get("success_rate") is None:
+        return "–"
+    if agg["seeds_with_success"] == 0:
+        return "no success"
+    if est is None:
+        return "not recorded"
+    text = fmt(est, digits)
+    return text if est.n == agg["n"] else f"{text} ({est.n} of {agg['n']} seeds)"
 
 
 def paper_estimates() -> dict[tuple[str, str], Estimate]:
@@ -207,9 +245,10 @@ def _label(cell: tuple[str, str]) -> str:
 
 def _directional(parts: list[tuple[tuple[str, str], tuple[str, str], str]], est) -> dict:
     """parts: (cell a, cell b, expected direction of a vs b)."""
-    missing = sorted({c for a, b, _ in parts for c in (a, b) if c not in est})
+    cells = list(dict.fromkeys(c for a, b, _ in parts for c in (a, b)))
+    missing = sorted(c for c in cells if c not in est)
     if missing:
-        return {"verdict": "inconclusive",
+        return {"verdict": "inconclusive", "cells": cells,
                 "evidence": "cells not in this sweep: " + ", ".join(_label(c) for c in missing)}
     lines, outcomes = [], []
     for a, b, want in parts:
@@ -222,14 +261,14 @@ def _directional(parts: list[tuple[tuple[str, str], tuple[str, str], str]], est)
         verdict = "not reproduced"
     else:
         verdict = "inconclusive"
-    return {"verdict": verdict, "evidence": "; ".join(lines)}
+    return {"verdict": verdict, "cells": cells, "evidence": "; ".join(lines)}
 
 
 def _among_best(target: tuple[str, str], est) -> dict:
     grid = [(a, p) for a in paper.ALGOS for p in paper.PREPROCESSINGS]
     missing = [c for c in grid if c not in est]
     if missing:
-        return {"verdict": "inconclusive",
+        return {"verdict": "inconclusive", "cells": grid,
                 "evidence": "needs the full 3 x 4 grid; not in this sweep: " + ", ".join(_label(c) for c in missing)}
     k = math.ceil(len(grid) / 4)
     others = [c for c in grid if c != target]
@@ -247,11 +286,12 @@ def _among_best(target: tuple[str, str], est) -> dict:
         verdict = "not reproduced"
     else:
         verdict = "inconclusive"
-    return {"verdict": verdict, "evidence": evidence}
+    return {"verdict": verdict, "cells": grid, "evidence": evidence}
 
 
 def claim_verdicts(est: Mapping[tuple[str, str], Estimate]) -> list[dict]:
-    """Verdicts of the paper's claims from Average-acc-std estimates per (algo, preprocess) cell."""
+    """Verdicts of the paper's claims from Average-acc-std estimates per (algo, preprocess) cell: one dict per
+    claim with its key, words, verdict, evidence and the cells it compares."""
     cells = [(a, p) for a in paper.ALGOS for p in paper.PREPROCESSINGS]
     rules = {
         "wavelet_lowers_all": lambda: _directional([((a, "wavelet"), (a, "raw"), "lower") for a in paper.ALGOS], est),
@@ -290,20 +330,24 @@ def algo_table_rows(algo: str, agg: Mapping, baseline: Mapping[str, Any] | None,
         a = agg.get((algo, prep))
         cols = [paper.METHOD_LABELS.get(prep, prep)]
         cols += [fmt(a[c] if a else None, 3) for c in ACC_COLUMNS]
+        cols.append(success_acc_text(a) if a else "–")
         cols += [fmt(a[c] if a else None, d) for c, _, d in EXTRA_COLUMNS]
         cols.append(str(a["n"]) if a else "0")
         cols += [f"{v:.6f}".rstrip("0") for v in ptab[prep]] if prep in ptab else ["–"] * 4
         rows.append(cols)
     if baseline is not None:
+        b = aggregate_cell([baseline])
         cols = ["Default gait (untrained)"]
-        cols += [fmt(Estimate.of([baseline.get(c)]), 3) for c in ACC_COLUMNS]
-        cols += [fmt(Estimate.of([baseline.get(c)]), d) if c != "training_time_s" else "0" for c, _, d in EXTRA_COLUMNS]
+        cols += [fmt(b[c], 3) for c in ACC_COLUMNS]
+        cols.append(success_acc_text(b))
+        cols += [fmt(b[c], d) if c != "training_time_s" else "0" for c, _, d in EXTRA_COLUMNS]
         cols += ["–"] + ["–"] * 4
         rows.append(cols)
     return rows
 
 
-TABLE_HEADER = ("Method", "Acc (x)", "Acc (y)", "Acc (z)", "Average", *(h for _, h, _ in EXTRA_COLUMNS), "Seeds",
+TABLE_HEADER = ("Method", "Acc (x)", "Acc (y)", "Acc (z)", "Average", "Average, successful episodes",
+                *(h for _, h, _ in EXTRA_COLUMNS), "Seeds",
                 "Paper Acc (x)", "Paper Acc (y)", "Paper Acc (z)", "Paper Average")
 
 
@@ -321,8 +365,63 @@ def devices_line(rows: Sequence[Mapping[str, Any]], written_on: Mapping[str, Any
     return line + "."
 
 
-def build_markdown(rows: Sequence[Mapping[str, Any]], meta: Mapping[str, Any] | None = None) -> str:
-    """summary.md from summary.csv's rows; `meta` (the sweep's config.json) adds the settings block."""
+def walking_lines(rows: Sequence[Mapping[str, Any]], success_target: float) -> list[str]:
+    """The summary's paragraph on which cells walk: every cell below `success_target` (mean success over seeds)
+    named with its success rate and its seeds', and the default gait's."""
+    agg = aggregate(rows)
+    below = [(cell, a) for cell, a in sorted(agg.items(), key=lambda kv: _cell_key(kv[0]))
+             if not walks(a, success_target)]
+    head = f"Walking: a cell walks when its success rate on the held episodes, mean over seeds, is at least " \
+           f"{success_target:.2f} (`--success-target`)."
+    if not agg:
+        text = head + " No trained cell yet."
+    elif not below:
+        text = head + f" Every one of the {len(agg)} cells walks."
+    else:
+        per_seed = {}
+        for r in rows:
+            if not is_baseline(r) and r.get("success_rate") is not None:
+                per_seed.setdefault((r["algo"], r["preprocess"]), []).append(f"s{r['seed']} {r['success_rate']:.3f}")
+        named = "; ".join(f"{_label(cell)} {a['success_rate'].mean:.3f} ({', '.join(per_seed.get(cell, []))})"
+                          for cell, a in below)
+        lead = (f"**No cell walks: all {len(agg)} are below the target**, so the acc-std tables and the claims compare "
+                "policies that fall or stand, not walking controllers." if len(below) == len(agg) else
+                f"**{len(below)} of the {len(agg)} cells are below the target.**")
+        text = f"{head} {lead} Below the target (success rate, mean over seeds; per seed): {named}."
+    baselines = [r for r in rows if is_baseline(r) and r.get("success_rate") is not None]
+    if baselines:
+        rate = baselines[0]["success_rate"]
+        text += f" The default gait (untrained): success rate {rate:.3f}, " + \
+                ("it walks." if rate >= success_target else "below the target.")
+    return [text, ""]
+
+
+def _cell_key(cell: tuple[str, str]) -> tuple[int, int, str, str]:
+    algo, prep = cell
+    return (paper.ALGOS.index(algo) if algo in paper.ALGOS else 99,
+            paper.PREPROCESSINGS.index(prep) if prep in paper.PREPROCESSINGS else 99, algo, prep)
+
+
+def walking_qualifier(cells: Sequence[tuple[str, str]], agg: Mapping, success_target: float) -> str:
+    """Whether the cells a claim compares walk: the words that follow its verdict."""
+    present = [c for c in cells if c in agg]
+    if not present:
+        return "no cell to compare"
+    below = [c for c in present if not walks(agg[c], success_target)]
+    if not below:
+        return "among walking policies"
+    if len(below) == len(present):
+        return "policies do not walk: the comparison is not between walking controllers"
+    return (f"{len(present) - len(below)} of {len(present)} cells walk; below the success target: "
+            + ", ".join(_label(c) for c in below))
+
+
+def build_markdown(rows: Sequence[Mapping[str, Any]], meta: Mapping[str, Any] | None = None,
+                   success_target: float = DEFAULT_SUCCESS_TARGET) -> str:
+    """summary.md from summary.csv's rows; `meta` (the sweep's config.json) adds the settings block; a cell
+    walks when its mean success rate is at least `success_target` (in (0, 1])."""
+    if not 0.0 < success_target <= 1.0:
+        raise ValueError(f"success_target must be in (0, 1], got {success_target}")
     meta = dict(meta or {})
     settings = meta.get("settings", {})
     agg = aggregate(rows)
@@ -346,8 +445,11 @@ def build_markdown(rows: Sequence[Mapping[str, Any]], meta: Mapping[str, Any] | 
             lines += [f"Rerun: `{meta['command']}`."]
         lines += [devices_line(rows, meta.get("device"))]
         lines += [""]
+    lines += walking_lines(rows, success_target)
     lines += ["Std of trunk acceleration (m/s^2) over each held evaluation episode (the same episodes for every "
-              "cell), averaged over the episodes; Average = mean of x, y, z. Each entry: mean ± 95% CI over seeds "
+              "cell), averaged over the episodes; Average = mean of x, y, z; Average, successful episodes: the same over "
+              "the episodes that crossed the finish line alone (mean over the seeds that have one; 'no success': "
+              "none did; 'not recorded': evaluated before the sweep kept it). Each entry: mean ± 95% CI over seeds "
               "(t-distribution); one seed: the value alone. Success rate: fraction of evaluation episodes that "
               "crossed the finish line; mean return and distance (m) over the same episodes; training time "
               "(s) of train.run over all of a cell's sessions (compiles included; work redone after a cut not "
@@ -365,7 +467,9 @@ def build_markdown(rows: Sequence[Mapping[str, Any]], meta: Mapping[str, Any] | 
     lines += ["## Claims of section 4.1", "",
               "Tested on the Average column (Welch 95% CI of each difference; see `experiments/tables.py`). "
               "reproduced: every comparison significant in the claimed direction; not reproduced: one "
-              "significant the other way; inconclusive: neither (e.g. one seed per cell: no CI).", ""]
+              "significant the other way; inconclusive: neither (e.g. one seed per cell: no CI). After the verdict: "
+              "whether the compared cells walk (success target above); a verdict says something about the study's "
+              "claims only among walking policies.", ""]
     seeds_per_cell = [v["n"] for v in agg.values()]
     if max(seeds_per_cell, default=0) < 2:
         lines += ["With fewer than 2 seeds in a cell there is no confidence interval, so every claim is "
@@ -375,7 +479,8 @@ def build_markdown(rows: Sequence[Mapping[str, Any]], meta: Mapping[str, Any] | 
                   "unresolved (the evidence column shows its point-estimate difference), so a claim that needs "
                   "one is at best inconclusive, or not reproduced where another comparison is significant the "
                   "other way.", ""]
-    claim_rows = [[c["claim"], c["paper_words"], c["tested_as"], f"**{c['verdict']}**", c["evidence"],
+    claim_rows = [[c["claim"], c["paper_words"], c["tested_as"],
+                   f"**{c['verdict']}**; {walking_qualifier(c['cells'], agg, success_target)}", c["evidence"],
                    theirs[c["key"]]["verdict"]] for c in ours]
     lines += _table(("Claim", "Paper", "Tested as", "Verdict (this sweep)", "Evidence (Average, m/s^2)",
                      "On the paper's own numbers"), claim_rows)
@@ -383,7 +488,7 @@ def build_markdown(rows: Sequence[Mapping[str, Any]], meta: Mapping[str, Any] | 
     return "\n".join(lines)
 
 
-def rewrite(sweep_dir: str | os.PathLike) -> Path:
+def rewrite(sweep_dir: str | os.PathLike, success_target: float = DEFAULT_SUCCESS_TARGET) -> Path:
     """Rebuilds summary.md from the sweep folder's summary.csv (and config.json)."""
     import json
     sweep_dir = Path(sweep_dir)
@@ -391,11 +496,28 @@ def rewrite(sweep_dir: str | os.PathLike) -> Path:
     meta = {}
     if (sweep_dir / "config.json").is_file():
         meta = json.loads((sweep_dir / "config.json").read_text())
-    atomic_write_text(sweep_dir / "summary.md", build_markdown(rows, meta))
+    atomic_write_text(sweep_dir / "summary.md", build_markdown(rows, meta, success_target))
     return sweep_dir / "summary.md"
 
 
+def success_target_arg(text: str) -> float:
+    """argparse type of --success-target: a fraction in (0, 1]."""
+    value = float(text)
+    if not 0.0 < value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1], got {text}")
+    return value
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m experiments.tables", description="rewrites SWEEP_DIR/summary.md "
+                                "from its summary.csv and config.json")
+    p.add_argument("sweep_dir")
+    p.add_argument("--success-target", type=success_target_arg, default=DEFAULT_SUCCESS_TARGET,
+                   help="success rate (mean over seeds) at which a cell walks (default %(default)s)")
+    args = p.parse_args(argv)
+    print(rewrite(args.sweep_dir, args.success_target))
+    return 0
+
+
 if __name__ == "__main__":
-    if len(sys.argv) != 2:
-        sys.exit("usage: python -m experiments.tables SWEEP_DIR   (rewrites SWEEP_DIR/summary.md)")
-    print(rewrite(sys.argv[1]))
+    sys.exit(main())

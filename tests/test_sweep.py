@@ -189,7 +189,7 @@ def test_table_writer_puts_numbers_in_the_right_cells(tmp_path):
     # claims: one seed / missing cells -> inconclusive
     claims = _md_table(md, "Claims")
     claims.pop("Claim")  # the header
-    assert len(claims) == 5 and all(v[2] == "**inconclusive**" for v in claims.values()), claims
+    assert len(claims) == 5 and all(v[2].startswith("**inconclusive**; ") for v in claims.values()), claims
     assert all(v[4] == "reproduced" for v in claims.values())  # on the paper's own numbers
 
 
@@ -254,7 +254,7 @@ def test_claims_note_on_cells_without_a_ci():
     assert "Cells with fewer than 2 seeds have no confidence interval" in mixed
     claims = _md_table(mixed, "Claims")
     verdicts = {k: v[2] for k, v in claims.items() if k != "Claim"}
-    assert verdicts["PPO + wavelet is the lowest of all"] == "**not reproduced**", verdicts
+    assert verdicts["PPO + wavelet is the lowest of all"].startswith("**not reproduced**; "), verdicts
     full = tables.build_markdown(_grid_rows(), meta)
     assert "Cells with fewer than 2 seeds" not in full and "so every claim is inconclusive" not in full
 
@@ -555,7 +555,7 @@ def test_sweep_writes_every_output(killed_and_resumed):
     assert {"jax", "mujoco", "brax"} <= set(cfg["versions"]) and cfg["device"]["platform"] == "cpu"
     assert len(cfg["sessions"]) >= 2 and "experiments.sweep" in cfg["command"]
     figs = {p.name for p in (out / "figures").glob("*.png")}
-    assert {"reward_curves.png", "acc_raw.png", "acc_wavelet.png", "gait_params.png", "success_rate.png",
+    assert {"learning_curves_ppo.png", "learning_curves_a2c.png", "acc_raw.png", "acc_wavelet.png", "gait_params.png", "success_rate.png",
             "acc_std_avg.png"} <= figs
     for name in ("ppo_raw_s0", "ppo_wavelet_s0", "default_gait"):  # figure records: PPO per preprocessing
         with np.load(out / "records" / f"{name}.npz") as z:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import jax
 
+from experiments import tables
 from experiments.sweep.plan import Plan, acquire_lock, make_plan, resolve_settings, write_config
 from experiments.sweep.presets import PRESETS, VALID_ALGOS, SweepError, log_line
 from experiments.sweep.report import report_only, write_report
@@ -103,6 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="JAX persistent compilation cache folder, or 'none' (default %(default)s; "
                         "JAX_COMPILATION_CACHE_DIR takes precedence)")
     p.add_argument("--no-figures", action="store_true", help="skip the figures")
+    p.add_argument("--success-target", type=tables.success_target_arg, default=tables.DEFAULT_SUCCESS_TARGET,
+                   help="success rate on the held episodes (mean over seeds) at which a cell walks; summary.md "
+                        "names every cell below it (default %(default)s; the report only, not the training)")
     p.add_argument("--dry-run", action="store_true", help="print the plan and exit (nothing is written)")
     p.add_argument("--report-only", action="store_true",
                    help="train nothing: rewrite summary.csv, summary.md and the figures from the cells finished "
@@ -168,7 +172,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.report_only or args.merge_from:
         return report_only(plan, figures=not args.no_figures,
-                           merge_from=Path(args.merge_from) if args.merge_from else None)
+                           merge_from=Path(args.merge_from) if args.merge_from else None,
+                           success_target=args.success_target)
     t0 = time.time()
     try:
         lock = acquire_lock(plan.out)
@@ -182,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
         raw_cfg = dataclasses.replace(plan.cells[0].run_config, preprocess="raw")
         validate(raw_cfg)  # bad settings fail here, before any worker starts
         failures = execute(plan, config, raw_cfg)  # the baseline: the cells' env and network, weights zeroed
-        write_report(plan, config, figures=not args.no_figures, t0=t0)
+        write_report(plan, config, figures=not args.no_figures, t0=t0, success_target=args.success_target)
     finally:
         lock.unlink(missing_ok=True)
     if plan.small_scale:

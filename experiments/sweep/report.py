@@ -42,8 +42,7 @@ def cell_row(cell: Cell, out: Path) -> dict | None:
         return None
     ev = s["eval"]
     return {"algo": cell.algo, "preprocess": cell.preprocess, "seed": cell.seed,
-            **{k: ev.get(k) for k in (*tables.ACC_COLUMNS, "success_rate", "fall_rate", "mean_return",
-                                      "mean_distance_m", "mean_length_steps")},
+            **{k: ev.get(k) for k in tables.EVAL_COLUMNS},
             "training_time_s": s.get("training_time_total_s", s.get("training_time_s")),
             "env_steps": s.get("env_steps"),
             "env_steps_per_s": s.get("env_steps_per_s"), "eval_episodes": s.get("eval_episodes"),
@@ -59,14 +58,13 @@ def baseline_row(out: Path, settings: dict) -> dict | None:
     b = json.loads(path.read_text(encoding="utf-8"))
     ev = b["eval"]
     return {"algo": tables.BASELINE_ALGO, "preprocess": tables.BASELINE_PREPROCESS, "seed": None,
-            **{k: ev.get(k) for k in (*tables.ACC_COLUMNS, "success_rate", "fall_rate", "mean_return",
-                                      "mean_distance_m", "mean_length_steps")},
+            **{k: ev.get(k) for k in tables.EVAL_COLUMNS},
             "training_time_s": 0.0, "env_steps": 0, "env_steps_per_s": None, "eval_episodes": b["eval_episodes"],
             "eval_seed": b["eval_seed"], "terrain": settings["terrain"], "run_dir": BASELINE_FILE,
             "device": (b.get("device") or {}).get("kind")}
 
 
-def write_summaries(plan: Plan, config: dict) -> list[dict]:
+def write_summaries(plan: Plan, config: dict, success_target: float = tables.DEFAULT_SUCCESS_TARGET) -> list[dict]:
     rows = [r for r in [baseline_row(plan.out, plan.settings)] if r is not None]
     rows += [r for r in (cell_row(c, plan.out) for c in sorted(plan.cells, key=_cell_order)) if r is not None]
     for r in rows:  # the same held episodes everywhere, or the comparison means nothing
@@ -74,16 +72,18 @@ def write_summaries(plan: Plan, config: dict) -> list[dict]:
             raise RuntimeError(f"{r['run_dir']} was evaluated on other episodes ({r['eval_episodes']} with seed "
                                f"{r['eval_seed']}) than the sweep's")
     tables.write_summary_csv(plan.out / SUMMARY_CSV, rows)
-    run_io.atomic_write_text(plan.out / SUMMARY_MD, tables.build_markdown(rows, config))
+    run_io.atomic_write_text(plan.out / SUMMARY_MD, tables.build_markdown(rows, config, success_target))
     return rows
 
 
-def write_report(plan: Plan, config: dict, figures: bool, t0: float) -> list[dict]:
-    """summary.csv, summary.md and (if `figures`) figures/*.png from what is finished in plan.out."""
-    rows = write_summaries(plan, config)
+def write_report(plan: Plan, config: dict, figures: bool, t0: float,
+                 success_target: float = tables.DEFAULT_SUCCESS_TARGET) -> list[dict]:
+    """summary.csv, summary.md and (if `figures`) figures/*.png from what is finished in plan.out; a cell walks
+    when its mean success rate is at least `success_target`."""
+    rows = write_summaries(plan, config, success_target)
     paths = []
     if figures:
-        paths = figures_lib.make_figures(plan.out, rows, config)
+        paths = figures_lib.make_figures(plan.out, rows, config, success_target)
     log_line(f"wrote {plan.out / SUMMARY_CSV}, {plan.out / SUMMARY_MD}"
              + (f" and {len(paths)} figures in {plan.out / FIGURES_DIR}" if paths else "")
              + f" ({fmt_s(time.time() - t0)})")
@@ -147,7 +147,8 @@ def merge_cells(plan: Plan, src: Path) -> list[str]:
     return copied
 
 
-def report_only(plan: Plan, figures: bool, merge_from: Path | None = None) -> int:
+def report_only(plan: Plan, figures: bool, merge_from: Path | None = None,
+                success_target: float = tables.DEFAULT_SUCCESS_TARGET) -> int:
     """--report-only: the report of the cells finished in plan.out, trained by this or other machines; trains
     nothing and leaves config.json as it is. summary.md says where it was written and gives the command for
     this folder. --merge-from DIR: first copies in what merge_cells takes from DIR, and config.json notes it."""
@@ -173,7 +174,7 @@ def report_only(plan: Plan, figures: bool, merge_from: Path | None = None) -> in
         # the grid of this command, as the Rerun line: config.json's is that of the last sweep that trained here
         here = {"device": provenance.environment_info()["device"], "grid": plan.grid,
                 "command": rerun_command(plan)}
-        rows = write_report(plan, {**config, **here}, figures=figures, t0=t0)
+        rows = write_report(plan, {**config, **here}, figures=figures, t0=t0, success_target=success_target)
     finally:
         lock.unlink(missing_ok=True)
     log_line(f"report of {sum(not tables.is_baseline(r) for r in rows)} of {len(plan.cells)} cells "
