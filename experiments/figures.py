@@ -12,7 +12,8 @@ acc_<prep>.png         trunk acceleration x / y / z over evaluation episode 0 be
 gait_params.png        the six policy gait parameters over the same episode without (default gait) and with
                        the trained controller (Figure 9), lengths in mm, the torso lean in deg
 success_rate.png       success rate on the held episodes per algorithm x preprocessing (mean over seeds)
-acc_std_avg.png        Average acc std per cell, mean +- 95% CI over seeds, next to the paper's Tables 3-5
+acc_std_avg.png        Average acc std per cell, mean +- 95% CI over seeds, over all held episodes and over the
+                       successful ones alone, next to the paper's Tables 3-5
 
 No jax: numpy + matplotlib (Agg) only.
 """
@@ -246,7 +247,10 @@ def success_figure(out: Path, rows: Sequence[Mapping[str, Any]], baseline: Mappi
 
 
 def acc_std_figure(out: Path, rows: Sequence[Mapping[str, Any]], baseline: Mapping | None) -> Path:
+    """acc_std_avg.png: per cell the Average acc std over all held episodes (bars, mean ± 95% CI over seeds) and
+    over the successful episodes alone (white diamonds, where a seed has one), beside the paper's Tables 3-5."""
     agg = tables.aggregate(rows)
+    walked_label = "successful episodes only"
     algos = [a for a in paper.ALGOS if any(k[0] == a for k in agg)]
     preps = list(paper.PREPROCESSINGS)
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.5))
@@ -263,13 +267,22 @@ def acc_std_figure(out: Path, rows: Sequence[Mapping[str, Any]], baseline: Mappi
                                  yerr=[e.halfwidth for _, e in with_ci], fmt="none", ecolor="k", capsize=3)
             for x, e in zip(xs[have], ests):
                 axes[0].text(x, e.mean + (e.halfwidth or 0.0), f"n={e.n}", ha="center", va="bottom", fontsize=7)
+            walked = [(x, e) for x, i in zip(xs[have], have)
+                      if (e := agg[(algos[i], p)].get("success_acc_std_avg")) is not None]
+            if walked:
+                axes[0].errorbar([x for x, _ in walked], [e.mean for _, e in walked],
+                                 yerr=[e.halfwidth or 0.0 for _, e in walked], fmt="D", ms=4, mfc="white", mec="k",
+                                 ecolor="0.45", capsize=2, label=walked_label)
+                walked_label = None  # one legend entry
         axes[1].bar(xs, [paper.PAPER_TABLES[a][p][3] for a in algos], width, color=PREP_COLOURS[p],
                     label=paper.METHOD_LABELS[p])
-    tops = [e.mean + (e.halfwidth or 0.0) for v in agg.values() if (e := v.get("acc_std_avg")) is not None]
+    tops = [e.mean + (e.halfwidth or 0.0) for v in agg.values() for c in ("acc_std_avg", "success_acc_std_avg")
+            if (e := v.get(c)) is not None]
     if baseline is not None and baseline.get("acc_std_avg") is not None:
         axes[0].axhline(baseline["acc_std_avg"], color="k", ls="--", lw=1, label="default gait (untrained)")
         tops.append(baseline["acc_std_avg"])
-    titles = ("This sweep (mean ± 95% CI over n seeds; one seed: no whisker)", "The paper (Tables 3-5)")
+    titles = ("This sweep (mean ± 95% CI over n seeds; one seed: no whisker)\nbars: all held episodes; "
+              "diamonds: the successful ones alone", "The paper (Tables 3-5)")
     for ax, title in zip(axes, titles):
         ax.set_xticks(range(len(algos)), [a.upper() for a in algos])
         ax.set_xlim(-0.5, len(algos) - 0.5)

@@ -176,3 +176,21 @@ def test_learning_curves_per_algorithm_over_env_steps_and_wall_clock(tmp_path, m
     assert success_steps[0] == ([100.0, 200.0], [0.0, 0.5]) and success_steps[1] == ([0, 1], [0.8, 0.8])
     assert success_wall[0] == ([5.0, 7.0], [0.0, 0.5])  # wall-clock over the sessions
     assert return_steps[0] == ([100.0, 200.0], [-10.0, 3.0]) and return_wall[1][1] == [-20.0, -20.0]
+
+
+def test_acc_std_figure_marks_the_successful_episodes_average(tmp_path, monkeypatch):
+    marked = []
+
+    def keep_markers(fig, path):
+        marked.extend((float(x), float(y)) for ln in fig.axes[0].get_lines() if ln.get_marker() == "D"
+                      for x, y in zip(ln.get_xdata(), ln.get_ydata()))
+        figures.plt.close(fig)
+        return path
+
+    monkeypatch.setattr(figures, "_save", keep_markers)
+    rows = [{"algo": "ppo", "preprocess": "raw", "seed": s, "acc_std_avg": 2.0, "success_rate": 0.0,
+             "success_acc_std_avg": None} for s in range(2)]  # walks in no episode: no marker
+    rows += [{"algo": "ppo", "preprocess": "wavelet", "seed": s, "acc_std_avg": 2.5, "success_rate": 1.0,
+              "success_acc_std_avg": v} for s, v in enumerate((1.5, 1.7))]
+    figures.acc_std_figure(tmp_path, rows, None)
+    assert len(marked) == 1 and marked[0] == pytest.approx((-0.1, 1.6))  # at the Wavelet bar (2nd of 4)
