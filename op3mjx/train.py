@@ -67,6 +67,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import io
 import os
 import shlex
@@ -80,14 +81,15 @@ import numpy as np
 from op3mjx import env as env_lib
 from op3mjx import preprocess as preprocess_lib
 from op3mjx import distributed, gait, provenance, run_io, scene
-from op3mjx.algos import ALGORITHMS, CheckpointError, CheckpointMismatchError
-from op3mjx.algos.loop import NonFiniteTrainingError
+from op3mjx.algos import ALGORITHMS, CheckpointError, CheckpointMismatchError, loop
+from op3mjx.algos.loop import LoopConfig, NonFiniteTrainingError
 from op3mjx.brax_env import randomization_fn, training_env
 from op3mjx.networks import (FORMAT, NetworkConfig, deterministic_policy, load_run, network_factory,
                              policy_actions, write_params)
 from op3mjx.reporter import (METRIC_COLUMNS, PHYSICS_STEPS_PER_ENV_STEP, Reporter, finite,
                              training_time_over_sessions, write_final_tb)
-from op3mjx.run_config import ENV_FLAG_FIELDS, EVAL_SEED, LOOP_ALGOS, RunConfig, preprocessor_class, to_argv, validate
+from op3mjx.run_config import (ENV_FLAG_FIELDS, EVAL_SEED, LOOP_ALGOS, Plan, RunConfig, preprocessor_class, to_argv,
+                               validate)
 from op3mjx.run_dir import (CHECKPOINT_SUBDIR, CONFIG_FILE, EVAL_RECORD_FILE, METRICS_FILE, POLICY_CHECK_FILE,
                             PORTABLE_CHECKPOINT_SUBDIR, PREVIOUS_SUMMARY_FILE, SUMMARY_FILE, inspect_out_dir,
                             run_identity, sim_changes)
@@ -108,6 +110,19 @@ MAX_CHECKPOINTS = 3
 
 def _log(msg: str) -> None:
     print(f"[op3mjx.train] {msg}", file=sys.stderr, flush=True)
+
+
+def loop_config(plan: Plan, out: Path) -> LoopConfig:
+    """The shared loop's settings of a validated run (ppo / a2c / trpo) writing to the run dir `out`."""
+    cfg = plan.config
+    return LoopConfig(
+        num_timesteps=cfg.timesteps, num_envs=cfg.num_envs, episode_length=cfg.episode_steps, seed=cfg.seed,
+        algorithm=cfg.algo, algo_config=plan.algo_config, normalize_observations=plan.network.normalize_observations,
+        freeze_normalizer=cfg.freeze_normalizer, num_evals=cfg.num_evals, num_eval_envs=max(cfg.train_eval_envs, 1),
+        deterministic_eval=True, run_evals=cfg.train_eval_envs > 0, checkpoint_dir=str(out / CHECKPOINT_SUBDIR),
+        checkpoint_every=cfg.checkpoint_every, resume=True, portable_checkpoint_dir=str(out / PORTABLE_CHECKPOINT_SUBDIR),
+        max_to_keep=MAX_CHECKPOINTS, time_budget_s=cfg.time_budget_s, init_std=cfg.init_std,
+        init_mean_action=cfg.init_action)
 
 
 def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None) -> dict:
@@ -176,21 +191,13 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
     t_train = time.time()
     reporter = Reporter(plan, out, session, rows, state.start_env_steps, t_train, progress,
                          tb_purge_step=state.start_env_steps + 1 if state.previous is not None else None)
-    entry = ALGORITHMS[cfg.algo]
-    kwargs = dict(num_envs=cfg.num_envs, episode_length=cfg.episode_steps, seed=cfg.seed, config=plan.algo_config,
-                  network_factory=network_factory(plan.network),
-                  normalize_observations=plan.network.normalize_observations, progress_fn=reporter,
-                  deterministic_eval=True, randomization_fn=randomization_fn(environment))
+    common = dict(network_factory=network_factory(plan.network), randomization_fn=randomization_fn(environment),
+                  progress_fn=reporter)
     if cfg.algo in LOOP_ALGOS:
-        kwargs.update(num_evals=cfg.num_evals, run_evals=cfg.train_eval_envs > 0,
-                      num_eval_envs=max(cfg.train_eval_envs, 1), checkpoint_dir=str(out / CHECKPOINT_SUBDIR),
-                      portable_checkpoint_dir=str(out / PORTABLE_CHECKPOINT_SUBDIR),
-                      checkpoint_every=cfg.checkpoint_every, resume=True, max_to_keep=MAX_CHECKPOINTS,
-                      time_budget_s=cfg.time_budget_s, init_std=cfg.init_std, init_mean_action=cfg.init_action,
-                      freeze_normalizer=cfg.freeze_normalizer)
+        init_params = None
         if cfg.init_from is not None and not resuming:
             warm = load_run(cfg.init_from)
-            kwargs["init_params"] = warm.params
+            init_params = warm.params
             if warm.env_config.sim != plan.env_config.sim:
                 _log(f"note: {cfg.init_from} was trained in other physics ({sim_changes(warm.env_config.sim, plan.env_config.sim)}); "
                      "to train in its physics, --set env.sim.FIELD=VALUE")
@@ -199,12 +206,18 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
             if cfg.init_action is not None:
                 start += f" at the constant mean action {list(cfg.init_action)}"
             _log(start + ("" if cfg.init_std is None else f", exploration std {cfg.init_std}"))
+        train_loop = functools.partial(loop.train, training_env(environment), loop_config(plan, out),
+                                       init_params=init_params, **common)
     else:
         if cfg.checkpoint_every is not None:
             _log("ppo_brax does not checkpoint (no exact resume): --checkpoint-every is ignored")
-        kwargs.update(num_evals=plan.brax_num_evals, num_eval_envs=cfg.train_eval_envs or cfg.eval_episodes)
+        train_loop = functools.partial(
+            ALGORITHMS[cfg.algo].train, training_env(environment), cfg.timesteps, num_envs=cfg.num_envs,
+            episode_length=cfg.episode_steps, seed=cfg.seed, config=plan.algo_config,
+            normalize_observations=plan.network.normalize_observations, deterministic_eval=True,
+            num_evals=plan.brax_num_evals, num_eval_envs=cfg.train_eval_envs or cfg.eval_episodes, **common)
     try:
-        make_policy, params, final_metrics = entry.train(training_env(environment), cfg.timesteps, **kwargs)
+        make_policy, params, final_metrics = train_loop()
     finally:
         reporter.close()
     train_time = time.time() - t_train

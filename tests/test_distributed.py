@@ -79,29 +79,29 @@ TINY = ["--algo", "ppo", "--preprocess", "raw", "--terrain", "flat", "--num-envs
         "--set", f"unroll_length={UNROLL}", "--set", "num_minibatches=2", "--set", "num_updates_per_batch=1",
         "--set", "net.policy_hidden_layer_sizes=8", "--set", "net.value_hidden_layer_sizes=8"]
 
-# Runs op3mjx.train's CLI with the algorithm's train wrapped: writes what this process saw to argv[1].
+# Runs op3mjx.train's CLI with the shared loop's train (op3mjx.algos.loop.train) wrapped: writes what this process saw to argv[1].
 PROCESS = r"""
 import hashlib, json, sys
 import jax
 import numpy as np
 from op3mjx import train
-from op3mjx.algos import ALGORITHMS
+from op3mjx.algos import loop
 
 report, argv = sys.argv[1], sys.argv[2:]
 seen = {"losses": []}
-entry = ALGORITHMS["ppo"]
+loop_train = loop.train
 
-def recording_train(env, num_timesteps, progress_fn, **kwargs):
+def recording_train(env, config, progress_fn, **kwargs):
     def progress(env_steps, metrics):
         seen["losses"].append(float(metrics["training/total_loss"]))
         progress_fn(env_steps, metrics)
-    make_policy, params, metrics = entry.train(env, num_timesteps, progress_fn=progress, **kwargs)
+    make_policy, params, metrics = loop_train(env, config, progress_fn=progress, **kwargs)
     leaves = [np.ascontiguousarray(np.asarray(x)) for x in jax.tree_util.tree_leaves(jax.device_get(params))]
     seen["params_sha256"] = hashlib.sha256(b"".join(x.tobytes() for x in leaves)).hexdigest()
     seen["update_step"] = int(metrics["update_step"])
     return make_policy, params, metrics
 
-ALGORITHMS["ppo"] = entry._replace(train=recording_train)
+loop.train = recording_train
 rc = train.main(argv)
 seen.update(rc=rc, process_index=jax.process_index(), process_count=jax.process_count(),
             global_devices=jax.device_count(), local_devices=jax.local_device_count())

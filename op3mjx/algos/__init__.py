@@ -8,7 +8,9 @@ picks by name and overrides any hyperparameter::
     make_policy, params, metrics = entry.train(env, num_timesteps, config=cfg,
                                                num_envs=..., episode_length=...)
 
-``ppo``/``a2c``/``trpo`` run the shared resumable loop (``loop.py``);
+``ppo``/``a2c``/``trpo`` run the shared resumable loop (``loop.py``), whose
+``loop.train(env, LoopConfig(...), network_factory=...)`` takes every setting
+as one checked ``LoopConfig`` (the keyword call above makes one);
 ``ppo_brax`` calls brax's own ``ppo.train`` (no exact resume).  Importing the
 package installs the jax compat shim brax needs (``compat.py``).
 """
@@ -22,6 +24,7 @@ ensure_brax_compat()
 from op3mjx.algos.a2c import A2CConfig  # noqa: E402
 from op3mjx.algos.checkpoint import CheckpointError, CheckpointMismatchError  # noqa: E402
 from op3mjx.algos.loop import train, train_a2c, train_ppo, train_trpo  # noqa: E402
+from op3mjx.algos.loop_config import LoopConfig  # noqa: E402
 from op3mjx.algos.ppo import PPOConfig  # noqa: E402
 from op3mjx.algos.ppo_brax import PPOBraxConfig, train_ppo_brax  # noqa: E402
 from op3mjx.algos.trpo import TRPOConfig  # noqa: E402
@@ -41,5 +44,5 @@ ALGORITHMS = {
 
 __all__ = ["ALGORITHMS", "AlgorithmEntry", "A2CConfig", "PPOConfig",
            "PPOBraxConfig", "TRPOConfig", "CheckpointError",
-           "CheckpointMismatchError", "ensure_brax_compat", "train",
+           "CheckpointMismatchError", "LoopConfig", "ensure_brax_compat", "train",
            "train_a2c", "train_ppo", "train_trpo", "train_ppo_brax"]
