@@ -30,6 +30,8 @@ present, must be reproduced by the exported NumPy policy. The documented layout:
                           are accepted as alternative key names; network is optional: brax's
                           defaults, swish and sizes read from the params)
     RUN_DIR/params.pkl    brax `brax.io.model.save_params` pickle of the params tuple above
+
+The params are read into float32 arrays by `op3mjx.policy_arrays`; `op3mjx.onnx_export` writes policy.onnx.
 """
 
 from __future__ import annotations
@@ -39,8 +41,6 @@ import dataclasses
 import datetime
 import hashlib
 import json
-import math
-import re
 import sys
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -51,6 +51,8 @@ from op3mjx import deploy, gait, preprocess, run_io, scenarios, scene
 from op3mjx.course import CourseConfig
 from op3mjx import provenance as provenance_lib
 from op3mjx.env import WINDOW, EnvConfig, RewardConfig, observation_size
+from op3mjx.onnx_export import write_onnx
+from op3mjx.policy_arrays import mlp_layers, normalizer_arrays
 from op3mjx.randomize import RandomizationConfig
 
 DEFAULT_ACTIVATION = "swish"             # brax make_ppo_networks' default (linen.swish)
@@ -95,74 +97,6 @@ def env_config_from_dict(data: Mapping[str, Any]) -> EnvConfig:
         params = params.items()
     data["preprocess_params"] = tuple((k, tuple(v) if isinstance(v, list) else v) for k, v in params)
     return EnvConfig(**data)
-
-
-# ----- reading brax params -----
-def _as_numpy(x) -> np.ndarray:
-    return np.asarray(x, np.float32)
-
-
-def mlp_layers(policy_params) -> list[tuple[np.ndarray, np.ndarray]]:
-    """[(kernel (in, out), bias (out,))] of brax's policy MLP (flax params {'params': {'hidden_<i>': ...}})."""
-    p = policy_params
-    if isinstance(p, Mapping) and "params" in p:
-        p = p["params"]
-    if not isinstance(p, Mapping):
-        raise ValueError(f"policy params must be a flax params dict, got {type(policy_params).__name__}")
-    index = {}
-    for key in p:
-        match = re.fullmatch(r"hidden_(\d+)", str(key))
-        if not match:
-            raise ValueError(f"unsupported policy network parameters {key!r}: only brax MLP Dense layers "
-                             "'hidden_<i>' are exported (no layer norm, no separate std head)")
-        index[int(match.group(1))] = key
-    if sorted(index) != list(range(len(index))) or not index:
-        raise ValueError(f"policy MLP layers must be hidden_0..hidden_<n-1>, got {sorted(p)}")
-    layers = []
-    for i in range(len(index)):
-        layer = p[index[i]]
-        if "kernel" not in layer or "bias" not in layer:
-            raise ValueError(f"policy layer {index[i]} must have a kernel and a bias")
-        kernel, bias = _as_numpy(layer["kernel"]), _as_numpy(layer["bias"])
-        if kernel.ndim != 2 or bias.shape != (kernel.shape[1],):
-            raise ValueError(f"policy layer {index[i]}: kernel {kernel.shape} / bias {bias.shape} mismatch")
-        if layers and layers[-1][0].shape[1] != kernel.shape[0]:
-            raise ValueError(f"policy layer {index[i]} input {kernel.shape[0]} != previous output "
-                             f"{layers[-1][0].shape[1]}")
-        layers.append((kernel, bias))
-    return layers
-
-
-def normalizer_arrays(normalizer_params, obs_size: int) -> tuple[np.ndarray, np.ndarray, float | None] | None:
-    """(mean, std, count) of a brax running_statistics state (or a {'mean', 'std'} mapping); None for none."""
-    if normalizer_params is None:
-        return None
-    get = (lambda k: normalizer_params.get(k)) if isinstance(normalizer_params, Mapping) \
-        else (lambda k: getattr(normalizer_params, k, None))
-    mean, std, count = get("mean"), get("std"), get("count")
-    if mean is None or std is None:
-        raise ValueError("normalizer params must have mean and std (brax running_statistics state)")
-    if isinstance(mean, Mapping):
-        raise ValueError("dict observations are not supported: the normaliser must be a single array")
-    mean, std = _as_numpy(mean), _as_numpy(std)
-    if mean.shape != (obs_size,) or std.shape != (obs_size,):
-        raise ValueError(f"normaliser mean/std have shapes {mean.shape}/{std.shape}, the env's observation "
-                         f"has {obs_size} entries")
-    if not np.all(std > 0):
-        raise ValueError("normaliser std must be > 0 everywhere")
-    return mean, std, _count(count)
-
-
-def _count(count) -> float | None:
-    """brax's count (a UInt64 of two uint32 halves, or an array) as a float; None if unreadable."""
-    if count is None:
-        return None
-    if hasattr(count, "hi") and hasattr(count, "lo"):
-        return float(int(np.asarray(count.hi)) * 2**32 + int(np.asarray(count.lo)))
-    try:
-        return float(np.asarray(count, np.float64))
-    except (TypeError, ValueError):
-        return None
 
 
 # ----- the spec -----
@@ -276,72 +210,6 @@ def build_spec(env_config: EnvConfig, layers, normalizer, activation: str, algo:
     return spec
 
 
-def _write_onnx(path: Path, layers, normalizer, activation: str, action_size: int) -> dict | None:
-    """policy.onnx (observation -> action); None if the onnx package is not importable."""
-    try:
-        import onnx
-        from onnx import TensorProto, helper, numpy_helper
-    except ImportError:
-        return None
-    opset = 17
-    nodes, inits = [], []
-    obs_size = layers[0][0].shape[0]
-
-    def const(name, value):
-        inits.append(numpy_helper.from_array(np.asarray(value, np.float32), name))
-        return name
-
-    h = "observation"
-    if normalizer is not None:
-        nodes.append(helper.make_node("Sub", [h, const("norm_mean", normalizer[0])], ["centred"]))
-        nodes.append(helper.make_node("Div", ["centred", const("norm_std", normalizer[1])], ["normalised"]))
-        h = "normalised"
-    for i, (kernel, bias) in enumerate(layers):
-        nodes.append(helper.make_node("MatMul", [h, const(f"kernel_{i}", kernel)], [f"mm_{i}"]))
-        nodes.append(helper.make_node("Add", [f"mm_{i}", const(f"bias_{i}", bias)], [f"pre_{i}"]))
-        h = f"pre_{i}"
-        if i == len(layers) - 1:
-            break
-        out = f"h_{i}"
-        if activation in ("swish", "silu"):
-            nodes.append(helper.make_node("Sigmoid", [h], [f"sig_{i}"]))
-            nodes.append(helper.make_node("Mul", [h, f"sig_{i}"], [out]))
-        elif activation == "identity":
-            out = h
-        elif activation == "gelu":  # tanh approximation, as flax.linen.gelu
-            c = const(f"gelu_c_{i}", [math.sqrt(2.0 / math.pi)])
-            k = const(f"gelu_k_{i}", [0.044715])
-            half, one = const(f"half_{i}", [0.5]), const(f"one_{i}", [1.0])
-            nodes += [helper.make_node("Mul", [h, h], [f"x2_{i}"]), helper.make_node("Mul", [f"x2_{i}", h], [f"x3_{i}"]),
-                      helper.make_node("Mul", [f"x3_{i}", k], [f"kx3_{i}"]),
-                      helper.make_node("Add", [h, f"kx3_{i}"], [f"inner_{i}"]),
-                      helper.make_node("Mul", [f"inner_{i}", c], [f"scaled_{i}"]),
-                      helper.make_node("Tanh", [f"scaled_{i}"], [f"t_{i}"]),
-                      helper.make_node("Add", [f"t_{i}", one], [f"t1_{i}"]),
-                      helper.make_node("Mul", [h, f"t1_{i}"], [f"xt_{i}"]),
-                      helper.make_node("Mul", [f"xt_{i}", half], [out])]
-        else:
-            op = {"relu": "Relu", "tanh": "Tanh", "elu": "Elu", "softplus": "Softplus"}[activation]
-            nodes.append(helper.make_node(op, [h], [out]))
-        h = out
-    inits.append(numpy_helper.from_array(np.array([0], np.int64), "loc_start"))
-    inits.append(numpy_helper.from_array(np.array([action_size], np.int64), "loc_end"))
-    inits.append(numpy_helper.from_array(np.array([1], np.int64), "loc_axis"))
-    nodes.append(helper.make_node("Slice", [h, "loc_start", "loc_end", "loc_axis"], ["loc"]))
-    nodes.append(helper.make_node("Tanh", ["loc"], ["action"]))
-    graph = helper.make_graph(
-        nodes, "op3mjx_policy",
-        [helper.make_tensor_value_info("observation", TensorProto.FLOAT, ["N", obs_size])],
-        [helper.make_tensor_value_info("action", TensorProto.FLOAT, ["N", action_size])],
-        initializer=inits)
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", opset)], producer_name="op3mjx")
-    model.ir_version = min(model.ir_version, 8)
-    onnx.checker.check_model(model)
-    onnx.save(model, str(path))
-    return {"file": path.name, "input": "observation", "output": "action", "opset": opset,
-            "computes": "(observation - mean) / std -> MLP -> tanh(loc); observation built as in 'observation'"}
-
-
 def check_out_dir(out_dir: str | Path, overwrite: bool = False) -> Path:
     """`out_dir` as a Path if an export may be written there: a missing or empty folder, or with `overwrite`
     a folder holding an earlier op3mjx export; ValueError (one line) otherwise."""
@@ -417,7 +285,7 @@ def _write_policy_folder(out: Path, params, env_config: EnvConfig, hidden_sizes:
     sha = hashlib.sha256(weights_path.read_bytes()).hexdigest()
     spec = build_spec(env_config, layers, normalizer, activation, algo, sha, provenance)
     if onnx:
-        spec["onnx"] = _write_onnx(out / deploy.ONNX_FILE, layers, normalizer, activation, action_size)
+        spec["onnx"] = write_onnx(out / deploy.ONNX_FILE, layers, normalizer, activation, action_size)
     run_io.write_json(out / deploy.POLICY_FILE, spec)
 
 

@@ -66,6 +66,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
 import time
 from typing import Any, Callable, Dict, Optional, Tuple
 
