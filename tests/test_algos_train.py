@@ -17,6 +17,7 @@ bitwise equal.  Exact resume: C's final params, full final checkpoint and
 env-step count must equal A's.
 """
 
+import dataclasses
 import json
 import math
 import os
@@ -32,7 +33,7 @@ import orbax.checkpoint as ocp
 import pytest
 
 from op3mjx.algos import ALGORITHMS, CheckpointError, CheckpointMismatchError
-from op3mjx.algos import probe
+from op3mjx.algos import LoopConfig, loop, probe
 
 ALGOS = ("ppo", "a2c", "trpo")
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -232,10 +233,31 @@ def test_unknown_hyperparameter_is_a_type_error():
                                 episode_length=5, learnin_rate=1.0)
 
 
+def test_loop_config_checks_its_fields_when_made_and_holds_the_resolved_algo_config():
+    sizes = dict(num_timesteps=1000, num_envs=4, episode_length=5)
+    cfg = LoopConfig(**sizes, algorithm="trpo")
+    assert cfg.algo_config == ALGORITHMS["trpo"].config_cls()  # None: the defaults, resolved once
+    assert cfg.steps_per_update == 4 * cfg.algo_config.unroll_length
+    assert cfg.total_updates == math.ceil(1000 / cfg.steps_per_update)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.num_envs = 8
+    for bad, match in ((dict(num_envs=0), "num_envs"), (dict(num_timesteps=1.5), "num_timesteps"),
+                       (dict(algorithm="sac"), "unknown algorithm"), (dict(resume=True), "needs a checkpoint_dir"),
+                       (dict(portable_checkpoint_dir="p"), "needs a checkpoint_dir"),
+                       (dict(time_budget_s=0.0), "time_budget_s"), (dict(init_std=1e-6), "init_std")):
+        with pytest.raises(ValueError, match=match):
+            LoopConfig(**dict(sizes, **bad))
+    with pytest.raises(TypeError, match="config must be a PPOConfig"):
+        LoopConfig(**sizes, algo_config=ALGORITHMS["a2c"].config_cls())
+    keywords = LoopConfig.from_keywords("a2c", 1000, num_envs=4, episode_length=5, learning_rate=0.5)
+    assert keywords.algo_config.learning_rate == 0.5 and keywords.num_envs == 4 and keywords.algorithm == "a2c"
+    with pytest.raises(TypeError, match="LoopConfig"):
+        loop.train(_MustNotRun(), sizes)
+
+
 def test_training_chunk_compiles_once_over_many_chunks(monkeypatch):
     """The host loop calls the pmapped chunk once per boundary (here 4): it must trace it once, not
     once for the first (host-array) call and again for the later (device-array) calls."""
-    from op3mjx.algos import loop
     traces = []
     original = loop.training_step
 
@@ -255,7 +277,6 @@ def test_training_chunk_compiles_once_over_many_chunks(monkeypatch):
 def test_time_budget_stops_early_with_a_checkpoint_and_resume_finishes(tmp_path):
     """A budget already spent after the first chunk: the loop stops there (one budget chunk of
     ceil(total / BUDGET_CHUNKS) updates), checkpoints it, and a resume without a budget runs the rest."""
-    from op3mjx.algos import loop
     cfg = ALGORITHMS["a2c"].config_cls(**probe.PROBE_HPARAMS["a2c"])
     per_update = probe.PROBE_COMMON["num_envs"] * cfg.unroll_length
     total = 2 * loop.BUDGET_CHUNKS  # budget chunks of 2 updates
