@@ -6,6 +6,7 @@ already (fresh start, resume from a checkpoint, a complete run, or a conflict). 
 from __future__ import annotations
 
 import dataclasses
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -79,7 +80,8 @@ def latest_checkpoint(out: Path) -> tuple[int | None, dict | None, Path | None]:
         if not candidates:
             return None, None, None
         checkpointer, update, meta = ckpt_lib.restore_newest_readable(
-            candidates, lambda c, step: c.check_readable(step), set_aside=False, warn=lambda m: _log(f"warning: {m}"))
+            candidates, lambda c, step: c.check_readable(step), set_aside=False,
+            warn=lambda m: print(f"[op3mjx.train] warning: {m}", file=sys.stderr, flush=True))
         return update, meta, Path(checkpointer.directory)
     finally:
         for c in checkpointers:

@@ -123,10 +123,12 @@ def random_batch(networks, params, normalizer_params, key: jax.Array,
 # every run of an algorithm uses exactly the same setup.
 
 PROBE_COMMON = dict(num_envs=32, episode_length=20, run_evals=False)
+# PPO / TRPO unroll a whole probe episode per update, so every update's history has finished episodes
+# (independent of the OP3 recipe's default unroll)
 PROBE_HPARAMS = {
-    "ppo": dict(),
+    "ppo": dict(unroll_length=PROBE_COMMON["episode_length"]),
     "a2c": dict(learning_rate=1.5e-3),
-    "trpo": dict(),
+    "trpo": dict(unroll_length=PROBE_COMMON["episode_length"]),
 }
 PROBE_TIMESTEPS = 60_000
 
