@@ -2,7 +2,8 @@
 
     from op3mjx.deploy import Policy
     policy = Policy.load("POLICY_DIR")          # written by `python -m op3mjx.export`
-    cmd = policy.act(window, current_gait, swing_flag)   # + gait_step=k if policy.observes_gait_step
+    cmd = policy.act(window, current_gait, swing_flag)   # + gait_step=k if policy.observes_gait_step,
+                                                         # + proprio=v if policy.observes_proprio
     publish(WalkingParam(**cmd.walking_param))  # /robotis/walking/set_params, at the swing apex
 
 Once per gait step (half a gait period, 0.3 s), at the swing apex where the step starts (P1 = T/4 or
@@ -19,7 +20,16 @@ P3 = 3T/4; see `policy.timing`), call `act` with
                 < T/2), -1 (or False) if at P3;
   gait_step     (keyword; only for a policy trained with `observe_gait_step`, see
                 `policy.observes_gait_step`) the index k of the step about to start: 0 at the first
-                `act` after the march in place, +1 per call.
+                `act` after the march in place, +1 per call;
+  proprio       (keyword; only for a policy trained with `EnvConfig.proprio`, see `policy.observes_proprio`)
+                the (20,) proprioception at the end of the window, `op3mjx.proprio.PROPRIO_NAMES` order:
+                the gravity direction in the trunk (IMU) frame (3, unit, upright (0, 0, -1)), the gyro
+                (3, rad/s, IMU frame), the 12 leg joint angles (rad; l_hip_yaw .. l_ank_roll, r_hip_yaw ..
+                r_ank_roll, in the model's joint axes and signs) and the left/right foot contact (2, 1 or 0).
+                On the robot: the IMU's orientation estimate through `op3mjx.proprio.gravity_in_trunk(np,
+                quat_wxyz)` (or its gravity vector, normalised), its gyro, the joint encoders (in the
+                model's signs) and foot contact switches or thresholded FSRs; in simulation a foot is in
+                contact when its sole is within `op3mjx.proprio.CONTACT_HEIGHT` (1 cm) of the ground.
 
 A policy with memory (`policy.memory_windows` K > 1) also sees the features of the K-1 windows before: pass
 the previous `GaitCommand` as `current_gait` (it carries them in `history`), None at an episode's start.
@@ -52,7 +62,8 @@ policy.json, schema version 1 (all lengths m, angles rad, times s, accelerations
                       [feature_history: the K-1 earlier windows' features, newest first, zeros before
                       the first; the segment states windows = K-1], previous_action (clipped to [-1, 1]),
                       swing_flag (+1 / -1), optionally gait_step (2 k / episode_steps - 1; the segment
-                      states episode_steps)
+                      states episode_steps), optionally proprio (size 20; the segment states its names,
+                      op3mjx.proprio.PROPRIO_NAMES, and contact_height_m)
     preprocessing     name (raw|wavelet|fuzzy_a|fuzzy_b), params {field: value} of its dataclass in
                       op3mjx.preprocess, output_size
     window            length 128, axes [x, y, z], units "m/s^2", sensor, sample_period_s
@@ -83,7 +94,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from op3mjx import preprocess, walking_param
+from op3mjx import preprocess, proprio as proprio_lib, walking_param
 
 FORMAT = "op3mjx-policy"
 SCHEMA_VERSION = 1
@@ -323,13 +334,22 @@ class Policy:
             self.episode_steps = named["gait_step"].get("episode_steps")
             if not (_is_kind(self.episode_steps, int) and self.episode_steps > 0):
                 raise _fail(where, "observation segment gait_step needs a positive integer 'episode_steps'")
+        self.observes_proprio = "proprio" in named  # the proprio segment: `act` needs proprio=(20,)
+        if self.observes_proprio:
+            expected.append(("proprio", sum(e[2] for e in expected), proprio_lib.PROPRIO_SIZE))
+            if named["proprio"].get("names") != list(proprio_lib.PROPRIO_NAMES):
+                raise _fail(where, f"observation segment proprio must name its entries "
+                                   f"{list(proprio_lib.PROPRIO_NAMES)}")
         got = [(g.get("name"), g.get("offset"), g.get("size")) if isinstance(g, dict) else g for g in segments]
         if got != [tuple(e) for e in expected]:
             raise _fail(where, f"observation.segments {got} must be {expected}")
-        if self.obs_size != expected[-1][1] + 1:
-            raise _fail(where, f"observation.size {self.obs_size} != the segments' total {expected[-1][1] + 1} "
+        total = expected[-1][1] + expected[-1][2]
+        if self.obs_size != total:
+            optional = (" + gait step 1" if self.observes_gait_step else "") \
+                + (f" + proprio {proprio_lib.PROPRIO_SIZE}" if self.observes_proprio else "")
+            raise _fail(where, f"observation.size {self.obs_size} != the segments' total {total} "
                                f"(features {self.feature_size} x {self.memory_windows} windows + previous action "
-                               f"{self.action_size} + swing flag 1" + (" + gait step 1)" if self.observes_gait_step else ")"))
+                               f"{self.action_size} + swing flag 1{optional})")
 
         # Network.
         if s.get("network.type", str) != "mlp":
@@ -468,14 +488,30 @@ class Policy:
                              f"act), got {gait_step!r}")
         return [2.0 * gait_step / self.episode_steps - 1.0]
 
+    def _proprio_entries(self, proprio) -> np.ndarray:
+        """(0,) for a policy without the proprio segment, else the (20,) proprio vector as float32."""
+        if not self.observes_proprio:
+            if proprio is not None:
+                raise ValueError("this policy does not observe proprioception; drop proprio")
+            return np.zeros(0, np.float32)
+        size = proprio_lib.PROPRIO_SIZE
+        if proprio is None:
+            raise ValueError(f"this policy observes proprioception: pass proprio, a ({size},) vector in "
+                             f"op3mjx.proprio.PROPRIO_NAMES order (see op3mjx.deploy)")
+        values = np.asarray(proprio, np.float32)
+        if values.shape != (size,):
+            raise ValueError(f"proprio must have shape ({size},) (op3mjx.proprio.PROPRIO_NAMES), got {values.shape}")
+        return values
+
     def empty_history(self) -> np.ndarray:
         """(K - 1, features) zeros: the feature history before the first window of an episode."""
         return np.zeros((self.memory_windows - 1, self.feature_size), np.float32)
 
     def observation(self, window, previous_action=None, swing_flag=1.0, gait_step=None,
-                    history=None) -> np.ndarray:
+                    history=None, proprio=None) -> np.ndarray:
         """The env's observation: preprocess(window) [++ history, the K-1 earlier windows' features, newest
-        first; None: zeros] ++ clip(previous_action) ++ swing flag [++ gait step entry], clipped."""
+        first; None: zeros] ++ clip(previous_action) ++ swing flag [++ gait step entry] [++ proprio (20,)],
+        clipped."""
         window = np.asarray(window, np.float32)
         if window.shape != (self.window_length, preprocess.NUM_AXES):
             raise ValueError(f"window must have shape ({self.window_length}, {preprocess.NUM_AXES}) "
@@ -490,7 +526,8 @@ class Policy:
             raise ValueError(f"history must have shape ({self.memory_windows - 1}, {self.feature_size}), "
                              f"got {history.shape}")
         obs = np.concatenate([features, history.reshape(-1), prev, np.array([self._swing_flag(swing_flag)]
-                                                      + self._gait_step_entry(gait_step), np.float32)])
+                                                      + self._gait_step_entry(gait_step), np.float32),
+                              self._proprio_entries(proprio)])
         obs = np.where(np.isfinite(obs), obs, 0.0)
         return np.clip(obs, -self.obs_clip, self.obs_clip).astype(np.float32)
 
@@ -527,16 +564,17 @@ class Policy:
                            history=history)
 
     def act(self, window, current_gait=None, swing_flag=1.0, *, previous_action=None,
-            gait_step=None) -> GaitCommand:
+            gait_step=None, proprio=None) -> GaitCommand:
         """The next gait step's parameters from the last step's accelerometer window (see module docs).
 
         `previous_action` (6,), if given, replaces `current_gait` (the action itself, not its values);
-        `gait_step` is required exactly when `observes_gait_step`.
+        `gait_step` is required exactly when `observes_gait_step`, `proprio` (20,) exactly when
+        `observes_proprio`.
         """
         prev = np.asarray(previous_action, np.float64) if previous_action is not None \
             else self._previous_action(current_gait)
         history = current_gait.history if isinstance(current_gait, GaitCommand) else None
-        obs = self.observation(window, prev, swing_flag, gait_step, history)
+        obs = self.observation(window, prev, swing_flag, gait_step, history, proprio)
         return self.command(self.action(obs), obs)
 
     def default_command(self) -> GaitCommand:

@@ -24,6 +24,10 @@ appends the episode clock (`gait_step_feature`), which lets a policy time its cl
 course (experiments/oracle_gait_search.py: timed climb steps cross paper_x4, a constant gait does not).
 `memory_windows=K` (beyond the paper: a memory, as blind stair climbing needed in Siekmann et al. 2021) puts
 the features of the K-1 earlier windows, newest first, after the current ones (zeros before the first).
+`proprio=True` (beyond the paper: proprioception at the gait step's end) appends, last, the 20 values of
+`op3mjx.proprio`: the gravity direction in the trunk frame (3), the gyro (3, rad/s), the 12 leg joint angles
+(rad) and the two feet's contact flags (a sole site within 1 cm of the ground under it). So the order is
+features [++ feature_history] ++ previous action ++ swing flag [++ gait step] [++ proprio].
 
 Scenarios (`EnvConfig.scenario`, see `op3mjx.scenarios`): the vibrating platform's position and velocity
 are prescribed before every physics step; balls are parked at the start of a gait step when their flight
@@ -46,7 +50,7 @@ from brax.envs.base import Env, State
 from mujoco import mjx
 from mujoco.mjx._src import support as mjx_support  # contact_force_dim: no public MJX equivalent
 
-from op3mjx import course, cpu_linalg, gait, preprocess, scenarios, scene, step_terms
+from op3mjx import course, cpu_linalg, gait, preprocess, proprio, scenarios, scene, step_terms
 from op3mjx.randomize import RandomizationConfig
 
 cpu_linalg.use_chunked_lapack_on_cpu()  # before any MJX program compiles: jaxlib 0.10's batched LAPACK can hang
@@ -98,6 +102,7 @@ class EnvConfig:
     obs_clip: float = 5.0           # observations are clipped to [-obs_clip, obs_clip]
     observe_gait_step: bool = False  # append the episode clock (see `gait_step_feature`) to the observation
     memory_windows: int = 1         # windows whose features the observation holds (1: the paper's; K: + K-1 earlier)
+    proprio: bool = False           # append proprioception at the gait step's end (`op3mjx.proprio`, 20 values)
     reward: RewardConfig = RewardConfig()
     sim: scene.SimConfig = scene.SimConfig()
     scenario: str | scenarios.ScenarioConfig = scenarios.DEFAULT_SCENARIO  # a name in scenarios.SCENARIOS
@@ -114,7 +119,7 @@ class EnvConfig:
         if self.preprocess not in preprocess.PREPROCESSINGS:
             raise ValueError(f"unknown preprocessing {self.preprocess!r}; valid: {', '.join(preprocess.PREPROCESSINGS)}")
         if (self.episode_steps < 1 or self.obs_clip <= 0 or not 0 < self.fall_height < self.walking_height
-                or not isinstance(self.observe_gait_step, bool)
+                or not isinstance(self.observe_gait_step, bool) or not isinstance(self.proprio, bool)
                 or not (isinstance(self.memory_windows, int) and 1 <= self.memory_windows <= MAX_MEMORY_WINDOWS)):
             raise ValueError(f"invalid EnvConfig: {self}")
         lo, hi = gait.POLICY_PARAM_BOUNDS["x_move"]
@@ -167,6 +172,7 @@ class OP3Env(Env):
         key = self.mj_model.key("stand")
         self._stand_qpos = jnp.asarray(key.qpos, jnp.float32)
         self._acc_adr = int(self.mj_model.sensor(ACC_SENSOR).adr[0])
+        self._proprio_adr = proprio.StateAddresses.of(self.mj_model)
         m = self.mj_model
         self._platforms = np.array([m.geom(f"platform{i + 2}").id for i in range(len(self.terrain.heights))], np.int32)
         self._slot_half_height = np.asarray(self.mj_model.geom_size[self._platforms, 2], np.float32)
@@ -338,10 +344,15 @@ class OP3Env(Env):
         noise = self.config.randomization.imu_noise_std * jax.random.normal(key, window.shape)
         return window + info["imu_bias"] + noise
 
+    def proprioception(self, data: mjx.Data, sys: mjx.Model) -> jax.Array:
+        """(20,) proprioception of `data` (`op3mjx.proprio`), the ground under the soles from `sys`."""
+        return proprio.observe(jnp, self._proprio_adr, data, lambda x: self.ground_height(x, data.qpos, sys))
+
     def _observe(self, window: jax.Array, action: jax.Array, phase: jax.Array, gait_step: jax.Array,
-                 history: jax.Array | None = None) -> jax.Array:
+                 history: jax.Array | None = None, proprioception: jax.Array | None = None) -> jax.Array:
         """preprocess(window) [++ history: the K-1 earlier windows' observed features, (K-1, features), newest
-        first] ++ clip(action) ++ swing flag (+1 at P1, -1 at P3) [++ gait_step_feature], clipped."""
+        first] ++ clip(action) ++ swing flag (+1 at P1, -1 at P3) [++ gait_step_feature] [++ proprioception
+        (20,)], clipped."""
         swing_flag = jnp.where(phase < 0.5 * self.default_gait.period_time, 1.0, -1.0)
         parts = [self.preprocessor(window)]
         if self.config.memory_windows > 1:
@@ -349,14 +360,20 @@ class OP3Env(Env):
         parts += [jnp.clip(action, -1.0, 1.0), swing_flag[None]]
         if self.config.observe_gait_step:
             parts.append(gait_step_feature(gait_step, self.config.episode_steps)[None])
+        if self.config.proprio:
+            parts.append(proprioception)
         obs = jnp.concatenate(parts)
         obs = jnp.where(jnp.isfinite(obs), obs, 0.0)
         return jnp.clip(obs, -self.config.obs_clip, self.config.obs_clip)
 
-    def _observe_into(self, info: dict, window: jax.Array, action: jax.Array) -> jax.Array:
-        """The observation after `window` (sensed first when the IMU is randomised), and, with memory, info's
-        `feature_history` moved on by it: the features as observed (clipped), as `op3mjx.deploy` keeps them."""
-        obs = self._observe(window, action, info["phase"], info["gait_step"], info.get("feature_history"))
+    def _observe_into(self, info: dict, window: jax.Array, action: jax.Array, data: mjx.Data,
+                      sys: mjx.Model) -> jax.Array:
+        """The observation after `window` (sensed first when the IMU is randomised) with `data` at its end in model
+        `sys`, and, with memory, info's `feature_history` moved on by it: the features as observed (clipped), as
+        `op3mjx.deploy` keeps them."""
+        proprioception = self.proprioception(data, sys) if self.config.proprio else None
+        obs = self._observe(window, action, info["phase"], info["gait_step"], info.get("feature_history"),
+                            proprioception)
         if self.config.memory_windows > 1:
             size = self.preprocessor.output_size
             info["feature_history"] = obs[:size * self.config.memory_windows].reshape(-1, size)[:-1]
@@ -388,8 +405,8 @@ class OP3Env(Env):
         if self._imu:
             extra["imu_bias"] = self.config.randomization.imu_bias_std * jax.random.normal(k_bias, (3,))
         # no mjx.forward first: mjx.step starts with one (a separate forward doubled the reset's compile time)
-        data, window, _ = self._simulate(self._episode_model(extra), data, gait.joint_targets(in_place, times),
-                                         vibration)
+        sys = self._episode_model(extra)
+        data, window, _ = self._simulate(sys, data, gait.joint_targets(in_place, times), vibration)
         phase = jnp.float32(gait.phase_marks(self.default_gait).p1)
         action = jnp.zeros(self.action_size)
         metrics = {name: jnp.zeros(()) for name in self.metric_names}
@@ -398,7 +415,7 @@ class OP3Env(Env):
                 "acc_window": window, **extra}
         if earlier := self.config.memory_windows - 1:  # no earlier windows at the start: zeros
             info["feature_history"] = jnp.zeros((earlier, self.preprocessor.output_size))
-        obs = self._observe_into(info, self._sensed(window, info, k_noise) if self._imu else window, action)
+        obs = self._observe_into(info, self._sensed(window, info, k_noise) if self._imu else window, action, data, sys)
         return State(data, obs, jnp.zeros(()), jnp.zeros(()), metrics, info)
 
     @property
@@ -466,15 +483,18 @@ class OP3Env(Env):
             level = course.next_level(info["course_level"], success, fell_early, cfg.course.levels,
                                       jax.random.fold_in(k_launch, 1))
             info["course_level"] = jnp.where(done > 0, level, info["course_level"])
-        obs = self._observe_into(info, self._sensed(window, info, k_noise) if self._imu else window, clipped)
+        obs = self._observe_into(info, self._sensed(window, info, k_noise) if self._imu else window, clipped,
+                                 data, sys)
         return state.replace(pipeline_state=data, obs=obs, reward=jnp.where(jnp.isfinite(reward), reward, 0.0),
                              done=done, metrics=metrics, info=info)
 
 
 def observation_size(config: EnvConfig) -> int:
-    """Length of the observation: K windows' features + previous action (6) + swing flag [+ gait step]."""
+    """Length of the observation: K windows' features + previous action (6) + swing flag [+ gait step]
+    [+ proprio (20)]."""
     features = preprocess.make_preprocessor(config.preprocess, **dict(config.preprocess_params)).output_size
-    return config.memory_windows * features + len(gait.POLICY_PARAM_NAMES) + 1 + int(config.observe_gait_step)
+    return (config.memory_windows * features + len(gait.POLICY_PARAM_NAMES) + 1 + int(config.observe_gait_step)
+            + proprio.PROPRIO_SIZE * config.proprio)
 
 
 def gait_step_feature(gait_step, episode_steps: int):

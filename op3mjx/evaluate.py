@@ -12,7 +12,8 @@ mujoco: the C engine, with the policy run by the NumPy runtime (`op3mjx.deploy.P
   the env's timing: stance keyframe, 64 settle physics steps, march in place (x_move 0) up to P1, then
   per gait step: act on the last 128-sample window, compute the step's 128 per-physics-step joint
   targets from the gait generator (`op3mjx.gait`, jax, once per gait step; only the target
-  computation uses jax), step MuJoCo 128 times sampling the `imu_acc` sensor after each, and detect
+  computation uses jax), step MuJoCo 128 times sampling the `imu_acc` sensor after each (a policy that
+  observes proprioception gets `op3mjx.proprio.observe` of the data at the step's end), and detect
   fall / success / timeout / non-finite physics as `OP3Env.step` does (MuJoCo's own reset after a
   diverged step, its BADQACC warning, counts as non-finite). The gait values come from policy.json,
   as on the robot.
@@ -58,7 +59,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from op3mjx import deploy, gait, preprocess, run_io, scenarios, scene, step_terms
+from op3mjx import deploy, gait, preprocess, proprio, run_io, scenarios, scene, step_terms
 from op3mjx.env import ACC_SENSOR, REWARD_TERMS, WINDOW, EnvConfig, OP3Env
 from op3mjx.export import env_config_from_dict
 from op3mjx.randomize import RandomizationConfig
@@ -210,6 +211,7 @@ def run_episode(policy: deploy.Policy, model: mujoco.MjModel, config: EnvConfig,
     data.qpos[0] += start_x
     mujoco.mj_forward(model, data)
     adr = int(model.sensor(ACC_SENSOR).adr[0])
+    proprio_adr = proprio.StateAddresses.of(model) if policy.observes_proprio else None
     dt = np.float32(model.opt.timestep)
     period = np.float32(policy.period_time)
     counter = [0]
@@ -239,8 +241,9 @@ def run_episode(policy: deploy.Policy, model: mujoco.MjModel, config: EnvConfig,
     ep = _Episode()
     for step in range(num_steps):
         swing = 1.0 if phase < 0.5 * period else -1.0
+        body = None if proprio_adr is None else proprio.observe(np, proprio_adr, data, terrain.height_at)
         command = policy.act(window if sense is None else sense(window), current_gait=command, swing_flag=swing,
-                             gait_step=step if policy.observes_gait_step else None)
+                             gait_step=step if policy.observes_gait_step else None, proprio=body)
         if not np.isfinite(policy.action(command.observation)).all():  # act zeroes it: the default gait's walk
             ep.nonfinite_action = True
             break

@@ -47,7 +47,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from op3mjx import deploy, gait, preprocess, run_io, scenarios, scene
+from op3mjx import deploy, gait, preprocess, proprio, run_io, scenarios, scene
 from op3mjx.course import CourseConfig
 from op3mjx import provenance as provenance_lib
 from op3mjx.env import WINDOW, EnvConfig, RewardConfig, observation_size
@@ -222,8 +222,8 @@ def build_spec(env_config: EnvConfig, layers, normalizer, activation: str, algo:
             "size": obs_size,
             "clip": float(env_config.obs_clip),
             "nonfinite_to": 0.0,
-            "order": "features [++ feature_history] ++ previous_action ++ swing_flag [++ gait_step]; non-finite "
-                     "entries -> 0; all "
+            "order": "features [++ feature_history] ++ previous_action ++ swing_flag [++ gait_step] [++ proprio]; "
+                     "non-finite entries -> 0; all "
                      "clipped to [-clip, clip]",
             "segments": [
                 {"name": "features", "offset": 0, "size": feature_size,
@@ -238,7 +238,12 @@ def build_spec(env_config: EnvConfig, layers, normalizer, activation: str, algo:
             ] + ([{"name": "gait_step", "offset": feature_size + history + action_size + 1, "size": 1,
                    "episode_steps": env_config.episode_steps,
                    "source": "2 k / episode_steps - 1 for the k-th gait step about to start (k = 0 at the "
-                             "first act after the march in place)"}] if env_config.observe_gait_step else []),
+                             "first act after the march in place)"}] if env_config.observe_gait_step else [])
+            + ([{"name": "proprio", "offset": obs_size - proprio.PROPRIO_SIZE, "size": proprio.PROPRIO_SIZE,
+                 "names": list(proprio.PROPRIO_NAMES), "contact_height_m": proprio.CONTACT_HEIGHT,
+                 "source": "at the end of the window: gravity direction in the trunk (IMU) frame (unit, upright "
+                           "(0, 0, -1)), gyro (rad/s), the 12 leg joint angles (rad), foot contact (1: the sole "
+                           "within contact_height_m of the ground)"}] if env_config.proprio else []),
         },
         "preprocessing": {"name": env_config.preprocess, "params": pre_params, "output_size": feature_size},
         "window": {
