@@ -241,9 +241,9 @@ def run_episode(policy: deploy.Policy, model: mujoco.MjModel, config: EnvConfig,
     ep = _Episode()
     for step in range(num_steps):
         swing = 1.0 if phase < 0.5 * period else -1.0
-        body = None if proprio_adr is None else proprio.observe(np, proprio_adr, data, terrain.height_at)
+        proprioception = None if proprio_adr is None else proprio.observe(np, proprio_adr, data, terrain.height_at)
         command = policy.act(window if sense is None else sense(window), current_gait=command, swing_flag=swing,
-                             gait_step=step if policy.observes_gait_step else None, proprio=body)
+                             gait_step=step if policy.observes_gait_step else None, proprio=proprioception)
         if not np.isfinite(policy.action(command.observation)).all():  # act zeroes it: the default gait's walk
             ep.nonfinite_action = True
             break

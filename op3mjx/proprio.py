@@ -75,7 +75,9 @@ class StateAddresses:
 
 def observe(xp, addresses: StateAddresses, data, ground_height):
     """The (20,) proprio vector of `data` (mujoco.MjData or mjx.Data after a step); `ground_height(x) -> z` (m)
-    is the ground under course positions x (m, shape (2,)), e.g. `scene.height_at` of the course."""
+    is the ground under course positions x (m, shape (2,)), e.g. `scene.height_at` of the course. The gyro and the
+    sole sites are as the last physics step's forward pass left them (MuJoCo's and MJX's sensors and kinematics are
+    one physics step behind qpos after a step), the orientation and the joint angles from qpos."""
     soles = data.site_xpos[addresses.soles]
     heights = soles[:, 2] - ground_height(soles[:, 0])
     return proprio_features(xp, data.qpos[addresses.quat:addresses.quat + 4],
