@@ -189,7 +189,7 @@ class OP3Env(Env):
             self._ball_geoms = jnp.array([m.geom(f"ball{i}").id for i in range(impacts.count)])
             self._body_geoms = jnp.array([m.geom(g).id for g in scene.BODY_GEOMS])
             self._trunk_geom = m.geom("trunk_collision").id
-            self._park = jnp.array([list(scenarios.park_position(i)) + [1.0, 0, 0, 0] for i in range(impacts.count)],
+            self._park = jnp.array([list(scene.park_position(i)) + [1.0, 0, 0, 0] for i in range(impacts.count)],
                                    jnp.float32)
 
     # ----- sizes -----

@@ -47,13 +47,12 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from op3mjx import deploy, gait, preprocess, proprio, run_io, scenarios, scene
-from op3mjx.course import CourseConfig
+from op3mjx import deploy, gait, preprocess, proprio, run_io
 from op3mjx import provenance as provenance_lib
-from op3mjx.env import WINDOW, EnvConfig, RewardConfig, observation_size
+from op3mjx.env import WINDOW, EnvConfig, observation_size
 from op3mjx.onnx_export import write_onnx
 from op3mjx.policy_arrays import mlp_layers, normalizer_arrays
-from op3mjx.randomize import RandomizationConfig
+from op3mjx.typed_config import from_dict
 
 DEFAULT_ACTIVATION = "swish"             # brax make_ppo_networks' default (linen.swish)
 PARAMS_FILES = ("params.pkl", "params")
@@ -75,28 +74,9 @@ def env_config_to_dict(config: EnvConfig) -> dict:
 
 
 def env_config_from_dict(data: Mapping[str, Any]) -> EnvConfig:
-    """Inverse of `env_config_to_dict`; unknown keys raise ValueError."""
-    data = dict(data)
-    fields = {f.name for f in dataclasses.fields(EnvConfig)}
-    unknown = sorted(set(data) - fields)
-    if unknown:
-        raise ValueError(f"unknown EnvConfig field(s) {unknown}")
-    if "reward" in data:
-        data["reward"] = RewardConfig(**data["reward"]) if isinstance(data["reward"], Mapping) else data["reward"]
-    if "sim" in data:
-        data["sim"] = scene.SimConfig.from_dict(data["sim"]) if isinstance(data["sim"], Mapping) else data["sim"]
-    if isinstance(data.get("scenario"), Mapping):
-        data["scenario"] = scenarios.ScenarioConfig.from_dict(data["scenario"])
-    if isinstance(data.get("randomization"), Mapping):
-        data["randomization"] = RandomizationConfig(**{k: tuple(v) if isinstance(v, list) else v
-                                                       for k, v in data["randomization"].items()})
-    if isinstance(data.get("course"), Mapping):
-        data["course"] = CourseConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data["course"].items()})
-    params = data.get("preprocess_params", ())
-    if isinstance(params, Mapping):
-        params = params.items()
-    data["preprocess_params"] = tuple((k, tuple(v) if isinstance(v, list) else v) for k, v in params)
-    return EnvConfig(**data)
+    """Inverse of `env_config_to_dict` (and the reader of a run dir's form): `typed_config.from_dict`, the one
+    reader of stored configs; unknown keys or bad values raise `RunConfigError` (a ValueError)."""
+    return from_dict(EnvConfig, dict(data), "env")
 
 
 # ----- the spec -----

@@ -2,7 +2,10 @@
 
 A finished run dir holds `params.msgpack` (the (normalizer, policy, value) params as a flax msgpack state
 dict) and `policy.json` (what rebuilds the networks: observation/action size, `NetworkConfig`, EnvConfig);
-`load_run` / `load_policy` read them back, `write_params` writes them.
+`write_params` writes them, `read_run_policy` is the one reader of that policy.json and `load_run` (on it)
+the one loader of a run (`load_policy`, `--init-from`, `op3mjx.export`, `op3mjx.robustness` use them).
+An exported policy's policy.json (`op3mjx.deploy`, format "op3mjx-policy") shares the file name, not the
+schema: `read_run_policy` refuses it with a pointer to `op3mjx.deploy.Policy.load`.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ from typing import Any, Callable
 import numpy as np
 
 from op3mjx import env as env_lib
-from op3mjx import gait, run_io
+from op3mjx import deploy, gait, run_io
 from op3mjx.typed_config import RunConfigError, from_dict
 
 FORMAT = "op3mjx.train/1"  # of a run dir's JSON files (policy.json, config.json, summary.json)
@@ -120,6 +123,21 @@ def policy_actions(inference_fn: Callable, obs: np.ndarray) -> np.ndarray:
         return np.asarray(act(np.asarray(obs, np.float32)))
 
 
+def read_run_policy(run_dir: Path) -> dict:
+    """The policy.json of the finished run dir `run_dir`. FileNotFoundError if it or params.msgpack is missing;
+    ValueError if it is an exported policy's (format "op3mjx-policy") or of another format."""
+    for name in (POLICY_FILE, PARAMS_FILE):
+        if not (run_dir / name).is_file():
+            raise FileNotFoundError(f"{run_dir / name} not found: not a finished op3mjx.train run dir "
+                                    "(params are written when training ends)")
+    info = run_io.read_json(run_dir / POLICY_FILE)
+    found = info.get("format", FORMAT) if isinstance(info, dict) else None  # runs before the field: FORMAT
+    if found != FORMAT:
+        hint = ": an exported policy, read it with op3mjx.deploy.Policy.load" if found == deploy.FORMAT else ""
+        raise ValueError(f"{run_dir / POLICY_FILE} has format {found!r}{hint}; a run dir's is {FORMAT!r}")
+    return info
+
+
 @dataclasses.dataclass(frozen=True)
 class LoadedRun:
     make_policy: Callable  # brax make_policy(params, deterministic=False)
@@ -137,11 +155,7 @@ def load_run(run_dir: str | os.PathLike) -> LoadedRun:
     from flax import serialization
 
     run_dir = Path(run_dir)
-    for name in (POLICY_FILE, PARAMS_FILE):
-        if not (run_dir / name).is_file():
-            raise FileNotFoundError(f"{run_dir / name} not found: not a finished op3mjx.train run dir "
-                                    "(params are written when training ends)")
-    info = run_io.read_json(run_dir / POLICY_FILE)
+    info = read_run_policy(run_dir)
     network = from_dict(NetworkConfig, info["network"], "net")
     env_config = from_dict(env_lib.EnvConfig, info["env_config"], "env")
     obs_size, action_size = int(info["observation_size"]), int(info["action_size"])
@@ -162,14 +176,12 @@ def load_policy(run_dir: str | os.PathLike) -> tuple[Callable, env_lib.EnvConfig
 
 def check_init_from(run_dir: Path, network: NetworkConfig, obs_size: int) -> None:
     """--init-from must name a finished run whose params fit this run's networks (checked on policy.json)."""
-    for name in (POLICY_FILE, PARAMS_FILE):
-        if not (run_dir / name).is_file():
-            raise RunConfigError(f"--init-from {run_dir}: {name} not found (a finished op3mjx.train run dir "
-                                 "is needed: params are written when training ends)")
     try:
-        info = run_io.read_json(run_dir / POLICY_FILE)
+        info = read_run_policy(run_dir)
         theirs = from_dict(NetworkConfig, info["network"], "net")
         their_obs, their_act = int(info["observation_size"]), int(info["action_size"])
+    except FileNotFoundError as e:
+        raise RunConfigError(f"--init-from {run_dir}: {e}") from None
     except (ValueError, KeyError, TypeError) as e:
         raise RunConfigError(f"--init-from {run_dir}: unreadable {POLICY_FILE} ({e})") from e
     differ = [f"{k} {a!r} there, {b!r} here" for k, a, b in (

@@ -39,13 +39,12 @@ from __future__ import annotations
 import dataclasses
 import math
 import types
-from typing import Any, Mapping
+from typing import Mapping
 
 import jax
 import jax.numpy as jnp
 
 from op3mjx import gait, scene
-from op3mjx.scene import park_position  # noqa: F401 - where a ball waits: the scene's geometry, kept here by name
 
 
 def _check(ok: bool, what: str) -> None:
@@ -127,15 +126,6 @@ class ScenarioConfig:
             lo, hi = (math.degrees(v) for v in gait.GAIT_PARAM_LIMITS["angle_move"])
             _check(lo <= self.turn_angle_deg <= hi,
                    f"scenario {self.name!r}: turn_angle_deg {self.turn_angle_deg} outside [{lo:g}, {hi:g}] deg")
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "ScenarioConfig":
-        """Inverse of dataclasses.asdict (JSON lists become tuples)."""
-        data = dict(data)
-        for key, sub in (("vibration", VibrationConfig), ("impacts", ImpactConfig)):
-            if isinstance(data.get(key), Mapping):
-                data[key] = sub(**{k: tuple(v) if isinstance(v, list) else v for k, v in data[key].items()})
-        return cls(**data)
 
 
 def _scenarios() -> dict[str, ScenarioConfig]:

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from collections.abc import Mapping
 from typing import ClassVar, Protocol
 
 import mujoco
@@ -163,11 +162,6 @@ class SimConfig:
 
     # the value a stored config (policy.json, config.json) that predates a field ran with
     LEGACY_FIELDS: ClassVar[dict] = {"eulerdamp": True}
-
-    @classmethod
-    def from_dict(cls, data: Mapping) -> "SimConfig":
-        """SimConfig from its stored (JSON) form, fields missing from old files at their LEGACY_FIELDS value."""
-        return cls(**{**cls.LEGACY_FIELDS, **data})
 
     def __post_init__(self):
         if self.timestep <= 0 or self.iterations < 1 or self.ls_iterations < 1 or self.force_limit <= 0:

@@ -95,14 +95,6 @@ from op3mjx.run_dir import (CHECKPOINT_SUBDIR, CONFIG_FILE, EVAL_RECORD_FILE, ME
                             run_identity, sim_changes)
 from op3mjx.typed_config import RunConfigError, field_keys, finite_float, finite_floats, type_name
 
-# names this module held before the run dir (op3mjx.run_dir) and the reporter (op3mjx.reporter) moved out,
-# kept for the tests and scripts that use op3mjx.train.<name>
-from op3mjx.reporter import REWARD_TERMS  # noqa: F401
-from op3mjx.run_dir import TB_DIR, checkpointed_update  # noqa: F401
-from op3mjx.run_dir import checkpoint_steps as _checkpoint_steps  # noqa: F401
-from op3mjx.run_dir import inspect_out_dir as _inspect_out_dir  # noqa: F401
-from op3mjx.run_dir import run_identity as _identity  # noqa: F401
-
 MAX_CHECKPOINTS = 3
 
 

@@ -16,6 +16,7 @@ import math
 import numbers
 import types
 import typing
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -31,6 +32,11 @@ def _is_union(hint) -> bool:
 
 def type_name(hint) -> str:
     return getattr(hint, "__name__", None) if not typing.get_args(hint) else str(hint).replace("typing.", "")
+
+
+def _is_pairs(args: tuple) -> bool:
+    """Whether tuple[args] is tuple[tuple[str, Any], ...]: (key, value) pairs, stored as a JSON object."""
+    return len(args) == 2 and args[1] is Ellipsis and typing.get_args(args[0]) == (str, Any)
 
 
 def convert(value: Any, hint: Any, name: str) -> Any:
@@ -65,6 +71,11 @@ def convert(value: Any, hint: Any, name: str) -> Any:
     origin = typing.get_origin(hint)
     if origin is tuple:
         args = typing.get_args(hint)
+        if _is_pairs(args) and isinstance(value, (Mapping, list, tuple)):  # stored as {key: value} or [[k, v]]
+            items = value.items() if isinstance(value, Mapping) else value
+            if not all(isinstance(kv, (list, tuple)) and len(kv) == 2 for kv in items):
+                fail(" (needs (key, value) pairs)")
+            return tuple((convert(k, str, name), tuple(v) if isinstance(v, list) else v) for k, v in items)
         if isinstance(value, str):
             text = value.strip().strip("()[]").strip()
             value = [v.strip() for v in text.split(",")] if text else []

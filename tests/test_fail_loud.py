@@ -288,9 +288,9 @@ def test_export_cli_out_is_a_file_or_a_full_folder(policy_dir, tmp_path, capsys)
 
 def test_evaluate_video_to_an_unwritable_path_fails_before_any_episode(policy_dir, tmp_path, capsys, nothing_runs):
     (tmp_path / "file").write_text("x")
-    for video, message in ((tmp_path / "file" / "v.mp4", "is a file, not a folder"), (tmp_path, "must end in"),
-                           (tmp_path / "v.txt", "must end in")):
-        rc, err = _run_main(evaluate.main, [policy_dir, "--steps", "1", "--video", video], capsys)
+    for path, message in ((tmp_path / "file" / "v.mp4", "is a file, not a folder"), (tmp_path, "must end in"),
+                          (tmp_path / "v.txt", "must end in")):
+        rc, err = _run_main(evaluate.main, [policy_dir, "--steps", "1", "--video", path], capsys)
         assert rc == 2 and message in err and "Traceback" not in err, err
 
 

@@ -134,8 +134,7 @@ def test_env_observation_equals_the_numpy_runtime(proprio_env, two_steps, policy
     assert not np.allclose(tails[1], tails[2])  # the proprio part follows the state
 
 
-def test_native_evaluation_passes_the_step_end_proprio(proprio_env, policy_dir):
-    env = proprio_env
+def test_native_evaluation_passes_the_step_end_proprio(policy_dir):
     policy = deploy.Policy.load(policy_dir)
     config = evaluate.env_config_for(policy, "flat")
     assert config.proprio

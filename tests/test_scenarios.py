@@ -133,7 +133,7 @@ def test_env_launches_balls_per_env_and_reparks_them():
     assert bool(go.all()) and (np.asarray(index) == 1).all()
     np.testing.assert_array_equal(balls["ball_next"], 0)
     np.testing.assert_array_equal(balls["ball_age"], [[1, 1]] * 4)  # capped at flight_steps
-    park0 = np.asarray(scenarios.park_position(0))
+    park0 = np.asarray(scene.park_position(0))
     np.testing.assert_allclose(out.qpos[:, env._ball_qpos:env._ball_qpos + 3], np.tile(park0, (4, 1)))  # parked
     assert float(out.qpos[0, env._ball_qpos + 7]) == 1.0  # ball 1 flies on until the launch re-places it
     trunk = np.asarray(data.geom_xpos[env._trunk_geom])

@@ -27,7 +27,7 @@ import pytest
 
 from experiments import paper_results as paper
 from experiments import sweep, tables
-from op3mjx import deploy, networks, run_io, train
+from op3mjx import deploy, networks, run_dir, run_io
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -382,7 +382,7 @@ def test_cells_cut_mid_training_run_first(tmp_path, capsys):
     (cells["ppo_raw_s0"] / "summary.json").write_text(json.dumps({"eval": {}}))  # trained, records not yet: still to do
     for name in ("a2c_raw_s0", "a2c_wavelet_s0"):  # a cut cell's params (of an earlier session) change nothing
         (cells[name] / networks.PARAMS_FILE).write_bytes(b"")
-    assert train.checkpointed_update(cells["a2c_wavelet_s0"]) == 3
+    assert run_dir.checkpointed_update(cells["a2c_wavelet_s0"]) == 3
     assert [c.name for c in sweep.cells_to_run(plan)] == ["a2c_raw_s0", "a2c_wavelet_s0", "ppo_raw_s0",
                                                         "ppo_wavelet_s0"]
     assert sweep.main([*args, "--dry-run"]) == 0
@@ -618,7 +618,7 @@ def test_merge_from_copies_only_finished_cells_of_the_same_sweep(killed_and_resu
     src = tmp_path / "device"  # what a cut device call brings back: one cell trained halfway, a stale lock
     shutil.copytree(done, src, ignore=shutil.ignore_patterns("checkpoints"))  # the tarball has no full ones
     (src / "cells" / "a2c_wavelet_s0" / "summary.json").unlink()
-    cut_at = train.checkpointed_update(src / "cells" / "a2c_wavelet_s0")  # its portable checkpoint's update
+    cut_at = run_dir.checkpointed_update(src / "cells" / "a2c_wavelet_s0")  # its portable checkpoint's update
     assert cut_at >= 1
     (src / sweep.LOCK_FILE).write_text(str(os.getpid()))
     out = tmp_path / "here"  # this machine's copy: one cell finished, one attempt unfinished, no baseline yet
@@ -634,7 +634,7 @@ def test_merge_from_copies_only_finished_cells_of_the_same_sweep(killed_and_resu
         assert (out / "cells" / c / "summary.json").read_text() == (done / "cells" / c / "summary.json").read_text()
     assert (out / "cells" / "ppo_raw_s0" / "summary.json").stat().st_mtime_ns == kept
     cut = out / "cells" / "a2c_wavelet_s0"  # cut there: copied with its portable checkpoint, unfinished
-    assert train.checkpointed_update(cut) == cut_at and not (cut / "summary.json").exists()
+    assert run_dir.checkpointed_update(cut) == cut_at and not (cut / "summary.json").exists()
     for c in ("ppo_wavelet_s0", "a2c_raw_s0"):  # copied without what only a resume or TensorBoard needs
         assert (done / "cells" / c / "tb").is_dir() and not (out / "cells" / c / "tb").exists()
         assert _has_checkpoint(done / "cells" / c) and not (out / "cells" / c / "checkpoints").exists()

@@ -27,7 +27,7 @@ import numpy as np
 import pytest
 
 from op3mjx import env as env_lib
-from op3mjx import brax_env, export, networks, run_config, run_io, train, typed_config
+from op3mjx import brax_env, export, networks, run_config, run_dir, run_io, train, typed_config
 from op3mjx.algos import checkpoint
 from op3mjx.algos.base import with_exploration_std
 
@@ -94,7 +94,7 @@ def test_tiny_run_writes_the_run_dir(tiny_run):
     for name in RUN_FILES:
         assert (out / name).is_file(), name
     assert not [p for p in out.rglob("*") if ".tmp." in p.name]  # atomic writes leave no tmp files
-    assert train._checkpoint_steps(out / "checkpoints")[-1] == UPDATES
+    assert run_dir.checkpoint_steps(out / "checkpoints")[-1] == UPDATES
 
     summary = run_io.read_json(out / "summary.json")
     assert SUMMARY_KEYS <= set(summary), SUMMARY_KEYS - set(summary)
@@ -142,7 +142,7 @@ def test_tiny_run_writes_the_run_dir(tiny_run):
     # config.json's command line rebuilds the same RunConfig
     argv = shlex.split(config["cli"])[3:]
     again = run_config.validate(train.config_from_args(train.build_parser().parse_args(argv)))
-    assert train._identity(again) == config["identity"]
+    assert run_dir.run_identity(again) == config["identity"]
 
     tags = _tb_scalars(out / "tb")
     assert [s for s, _ in tags["training/episode_sum_reward"]] == list(range(PER_UPDATE, TIMESTEPS + 1, PER_UPDATE))
@@ -276,7 +276,7 @@ def test_api_validation_and_typed_overrides(tmp_path, nothing_built):
     assert plan.steps_per_update == 8 * a.unroll_length and plan.planned_env_steps >= 1000
     # the same through the CLI's --set
     args = train.build_parser().parse_args(run_config.to_argv(cfg))
-    assert train._identity(run_config.validate(train.config_from_args(args))) == train._identity(plan)
+    assert run_dir.run_identity(run_config.validate(train.config_from_args(args))) == run_dir.run_identity(plan)
     with pytest.raises(typed_config.RunConfigError, match="vf_minibatches"):
         run_config.validate(dataclasses.replace(cfg, num_envs=3, algo_overrides=(("unroll_length", 3),)))
 
@@ -288,17 +288,17 @@ def test_configs_stored_before_eulerdamp_existed_keep_it_on(tmp_path, nothing_bu
                                           seed=0, out_dir=str(tmp_path / "run"), resume=True,
                                           env_overrides=(("sim.eulerdamp", "false"),)))
     assert plan.env_config.sim.eulerdamp is False
-    identity = train._identity(plan)
+    identity = run_dir.run_identity(plan)
     del identity["env_config"]["sim"]["eulerdamp"]
     (tmp_path / "run").mkdir()
     run_io.write_json(tmp_path / "run" / "config.json", {"format": networks.FORMAT, "identity": identity})
     with pytest.raises(typed_config.RunConfigError, match="eulerdamp: True in the run dir, False now"):
-        train._inspect_out_dir(plan)
+        run_dir.inspect_out_dir(plan)
     stored = export.env_config_to_dict(plan.env_config)
     del stored["sim"]["eulerdamp"]
     assert export.env_config_from_dict(stored).sim.eulerdamp is True
     assert typed_config.from_dict(env_lib.EnvConfig, identity["env_config"], "env").sim.eulerdamp is True
-    assert typed_config.from_dict(env_lib.EnvConfig, train._identity(plan)["env_config"], "env") == plan.env_config
+    assert typed_config.from_dict(env_lib.EnvConfig, run_dir.run_identity(plan)["env_config"], "env") == plan.env_config
 
 
 def test_bad_input_exit_code_through_the_real_cli(tmp_path):
@@ -425,14 +425,14 @@ def test_sigkill_then_resume_continues_the_run(tiny_run, tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "op3mjx.train", *map(str, args)], cwd=REPO,
                             env=_subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     deadline = time.time() + 900
-    while not train._checkpoint_steps(out / "checkpoints"):
+    while not run_dir.checkpoint_steps(out / "checkpoints"):
         assert proc.poll() is None, f"run ended before its first checkpoint:\n{proc.stdout.read()[-4000:]}"
         assert time.time() < deadline, "no checkpoint appeared"
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.communicate()
     assert proc.returncode == -signal.SIGKILL
-    killed_at = train._checkpoint_steps(out / "checkpoints")[-1]
+    killed_at = run_dir.checkpoint_steps(out / "checkpoints")[-1]
     assert 1 <= killed_at < UPDATES, "the run finished before it was killed"
     assert not (out / "summary.json").exists()
     rows_before = run_io.read_csv(out / "metrics.csv")
@@ -470,8 +470,8 @@ def test_time_budget_stops_saves_and_resumes_to_the_straight_run(tiny_run, tmp_p
     summary = run_io.read_json(out / "summary.json")
     assert summary["stopped_by_time_budget"] is True and summary["time_budget_s"] == 0.001
     assert summary["env_steps"] == PER_UPDATE  # the first stop: ceil(8 updates / BUDGET_CHUNKS) = 1 update
-    assert train._checkpoint_steps(out / "checkpoints") == [1] and (out / "params.msgpack").is_file()
-    assert train._checkpoint_steps(out / "checkpoints_portable") == [1]
+    assert run_dir.checkpoint_steps(out / "checkpoints") == [1] and (out / "params.msgpack").is_file()
+    assert run_dir.checkpoint_steps(out / "checkpoints_portable") == [1]
     # On another machine only the run dir without its full checkpoints came along (what a device call brings
     # back): the resume continues from the portable checkpoint's update with new episodes.
     moved = tmp_path / "moved"
@@ -483,7 +483,7 @@ def test_time_budget_stops_saves_and_resumes_to_the_straight_run(tiny_run, tmp_p
     assert summary["env_steps"] == TIMESTEPS and summary["resumed_from_env_steps"] == PER_UPDATE
     assert [int(r["env_steps"]) for r in run_io.read_csv(moved / "metrics.csv")] == list(
         range(PER_UPDATE, TIMESTEPS + 1, PER_UPDATE))
-    assert train._checkpoint_steps(moved / "checkpoints_portable") == [UPDATES]
+    assert run_dir.checkpoint_steps(moved / "checkpoints_portable") == [UPDATES]
     proc = _cli(args + ["--resume"])
     assert proc.returncode == 0, proc.stdout[-5000:]
     summary = run_io.read_json(out / "summary.json")
@@ -525,6 +525,10 @@ def test_init_from_warm_starts_and_refuses_params_that_do_not_fit(tiny_run, tmp_
     refused(["--init-from", tiny_run, "--set", "env.observe_gait_step=true"], r"observation size \d+ there, \d+ here")
     refused(["--init-from", tiny_run, "--set", "net.policy_hidden_layer_sizes=8"], r"network .* there")
     refused(["--init-from", tmp_path / "nowhere"], r"policy.json not found")
+    exported = tmp_path / "exported"  # an export's policy.json: same name, another schema
+    export.export_run(tiny_run, exported, onnx=False)
+    (exported / networks.PARAMS_FILE).write_bytes(b"")
+    refused(["--init-from", exported], r"an exported policy, read it with op3mjx.deploy.Policy.load")
     refused(["--init-from", tiny_run, "--algo", "ppo_brax"], r"--init-from needs one of our training loops")
 
 
@@ -563,8 +567,8 @@ def test_freeze_normalizer_flag_is_checked_and_kept(tmp_path, capsys):
     assert cfg.freeze_normalizer and "--freeze-normalizer" in run_config.to_argv(cfg)
     plain = train.config_from_args(train.build_parser().parse_args([str(x) for x in TINY + ["--out", tmp_path / "a"]]))
     assert "--freeze-normalizer" not in run_config.to_argv(plain)
-    assert train._identity(run_config.validate(cfg))["freeze_normalizer"] is True
-    assert train._identity(run_config.validate(plain))["freeze_normalizer"] is False
+    assert run_dir.run_identity(run_config.validate(cfg))["freeze_normalizer"] is True
+    assert run_dir.run_identity(run_config.validate(plain))["freeze_normalizer"] is False
 
 
 def test_init_std_sets_the_warm_start_exploration_std(tiny_run, tmp_path, capsys):
