@@ -76,6 +76,7 @@ class OracleSchedule:
         self.policy, self.cruise, self.climb, self.near, self.far = policy, cruise, climb, near, far
         self.climb_at = None if climb_at is None else frozenset(climb_at)
         self.observes_gait_step = False  # run_episode's question to a Policy: it counts steps itself
+        self.observes_proprio = False
         self.step = 0
         self.base_gait, self.period_time = policy.base_gait, policy.period_time
         self.up_edges = up_step_edges(terrain)
@@ -87,7 +88,8 @@ class OracleSchedule:
     def frame(self, model, data, step) -> None:
         self.data = data
 
-    def act(self, window, current_gait=None, swing_flag=1.0, gait_step=None) -> deploy.GaitCommand:
+    def act(self, window, current_gait=None, swing_flag=1.0, gait_step=None, proprio=None) -> deploy.GaitCommand:
+        """run_episode's call of `deploy.Policy.act`; the schedule reads the robot's position, not its sensors."""
         if self.stair_climb is not None and self.step in self.stair_climb_at:
             climbing, values = True, self.stair_climb
         else:

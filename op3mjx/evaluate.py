@@ -244,7 +244,8 @@ def run_episode(policy: deploy.Policy, model: mujoco.MjModel, config: EnvConfig,
         proprioception = None if proprio_adr is None else proprio.observe(np, proprio_adr, data, terrain.height_at)
         command = policy.act(window if sense is None else sense(window), current_gait=command, swing_flag=swing,
                              gait_step=step if policy.observes_gait_step else None, proprio=proprioception)
-        if not np.isfinite(policy.action(command.observation)).all():  # act zeroes it: the default gait's walk
+        # a network's non-finite action (act zeroes it: the default gait's walk); a schedule's are finite
+        if isinstance(policy, deploy.Policy) and not np.isfinite(policy.action(command.observation)).all():
             ep.nonfinite_action = True
             break
         if on_step is not None:

@@ -26,7 +26,7 @@ from brax.training.agents.ppo import networks as ppo_networks
 
 from experiments import robustness as robustness_cli
 from op3mjx import env as env_lib
-from op3mjx import deploy, evaluate, export, gait, networks, robustness, run_io, scene, train, video, walk
+from op3mjx import deploy, evaluate, export, gait, networks, robustness, run_dir, run_io, scene, train, video, walk
 from op3mjx.algos import checkpoint, loop
 from op3mjx.randomize import RandomizationConfig
 from op3mjx.run_config import RunConfig, validate
@@ -394,7 +394,7 @@ def test_nonfinite_loss_stops_training_keeps_the_last_checkpoint_and_writes_no_s
     assert rc == 1, err
     assert "training diverged in update 4 (of 8)" in err and "total_loss" in err and "policy params" in err, err
     assert "the last checkpoint, update 3, is kept" in err, err
-    assert train._checkpoint_steps(out / "checkpoints") == [1, 2, 3]
+    assert run_dir.checkpoint_steps(out / "checkpoints") == [1, 2, 3]
     for name in ("summary.json", "params.msgpack", "policy.json", "eval_record.npz"):
         assert not (out / name).exists(), name
     assert [int(r["env_steps"]) for r in run_io.read_csv(out / "metrics.csv")] == [8, 16, 24]  # no NaN report
@@ -420,7 +420,7 @@ def test_resume_falls_back_past_a_truncated_newest_checkpoint_and_continues_exac
     assert f"Resuming from {out}/checkpoints/7 (update 7) instead: the work of update 8 is lost" in err, err
     assert "metrics.csv was damaged: line 9 was cut" in err and "logs that update again" in err, err
     assert "Traceback" not in err, err
-    assert (out / "checkpoints" / "8.unreadable").is_dir() and train._checkpoint_steps(out / "checkpoints")[-1] == 8
+    assert (out / "checkpoints" / "8.unreadable").is_dir() and run_dir.checkpoint_steps(out / "checkpoints")[-1] == 8
     a, b = networks.load_run(straight_run), networks.load_run(out)
     for x, y in zip(jax.tree_util.tree_leaves(a.params), jax.tree_util.tree_leaves(b.params)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))

@@ -53,8 +53,8 @@ def test_report_for_the_committed_policy(tmp_path, capsys, monkeypatch):
     md = (out / "report.md").read_text()
     assert "| turn_left |" in md and "Held-out terrains" in md and report["device"] in md
     assert (out / "scenarios.png").stat().st_size > 1000 and (out / "heldout.png").stat().st_size > 1000
-    # Saved after the scenario (partial, marked so), then complete at the end.
-    assert [(len(r["rows"]), r["complete"]) for r, _ in written] == [(1, False), (2, True)]
+    # Saved after every finished case (partial, marked so), then complete at the end.
+    assert [(len(r["rows"]), r["complete"]) for r, _ in written] == [(1, False), (2, False), (2, True)]
     assert "PARTIAL" in written[0][1] and "PARTIAL" not in md and report["complete"] is True
     assert all(r["device"] == report["device"] for r in report["rows"])
     assert report["versions"]["mujoco-mjx"] == importlib.metadata.version("mujoco-mjx")
