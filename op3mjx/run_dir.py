@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from op3mjx import run_io, scene
-from op3mjx.algos import CheckpointMismatchError
+from op3mjx.algos import ALGORITHMS, CheckpointMismatchError
 from op3mjx.networks import FORMAT
 from op3mjx.run_config import LOOP_ALGOS, Plan
 from op3mjx.typed_config import RunConfigError
@@ -39,11 +39,16 @@ def sim_changes(there: scene.SimConfig, here: scene.SimConfig) -> str:
 
 
 def with_legacy_fields(identity: dict) -> dict:
-    """A stored identity with the sim fields it predates at the values it ran with (SimConfig.LEGACY_FIELDS)."""
+    """A stored identity with the fields it predates at the values it ran with: the sim's
+    (SimConfig.LEGACY_FIELDS) and its algorithm config's (the config class's LEGACY_FIELDS, if any)."""
     sim = identity.get("env_config", {}).get("sim")
-    if not isinstance(sim, dict):
-        return identity
-    return {**identity, "env_config": {**identity["env_config"], "sim": {**scene.SimConfig.LEGACY_FIELDS, **sim}}}
+    if isinstance(sim, dict):
+        identity = {**identity, "env_config": {**identity["env_config"], "sim": {**scene.SimConfig.LEGACY_FIELDS, **sim}}}
+    algo_config = identity.get("algo_config")
+    entry = ALGORITHMS.get(identity.get("algo"))
+    if isinstance(algo_config, dict) and entry is not None:
+        identity = {**identity, "algo_config": {**getattr(entry.config_cls, "LEGACY_FIELDS", {}), **algo_config}}
+    return identity
 
 
 def _flatten(d: Any, prefix: str = "") -> dict:

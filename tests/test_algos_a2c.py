@@ -91,11 +91,26 @@ def test_policy_gradient_is_unbiased_for_expected_reward():
                                atol=0.03)
 
 
-def test_update_is_clipped_rmsprop_with_defaults():
-    cfg = a2c.A2CConfig()
+def _reference_step(grads, opt_state, params, clip_per_network: bool):
+    """optax by hand: the gradient clipped to norm 0.5 (each network's part on its own, or jointly),
+    then RMSprop(7e-4, decay 0.99, eps 1e-5)."""
+    if clip_per_network:
+        clip = optax.clip_by_global_norm(0.5)
+        grads = grads.replace(policy=clip.update(grads.policy, optax.EmptyState())[0],
+                              value=clip.update(grads.value, optax.EmptyState())[0])
+    else:
+        grads = optax.clip_by_global_norm(0.5).update(grads, optax.EmptyState())[0]
+    upd, state = optax.rmsprop(7e-4, decay=0.99, eps=1e-5).update(grads, opt_state[1], params)
+    return optax.apply_updates(params, upd), state
+
+
+@pytest.mark.parametrize("clip_per_network", [True, False])
+def test_update_is_clipped_rmsprop_with_defaults(clip_per_network):
+    cfg = a2c.A2CConfig(clip_per_network=clip_per_network)
     assert (cfg.learning_rate, cfg.rms_decay, cfg.rms_eps, cfg.vf_loss_coefficient,
             cfg.entropy_cost, cfg.max_grad_norm, cfg.gae_lambda) == \
         (7e-4, 0.99, 1e-5, 0.5, 0.01, 0.5, 1.0)
+    assert a2c.A2CConfig().clip_per_network
     nets = _bandit_networks(tanh=True)
     data, _ = _bandit_batch(PARAMS.policy["mu"], 1.0,
                             lambda u: -jnp.sum(u**2, -1), 64, jax.random.PRNGKey(3))
@@ -104,20 +119,56 @@ def test_update_is_clipped_rmsprop_with_defaults():
 
     @jax.jit
     def both(params, opt_state):
-        ours, ours_state, _ = a2c.update(cfg, nets, params, opt_state, None, data, key)
+        ours, ours_state, metrics = a2c.update(cfg, nets, params, opt_state, None, data, key)
         grads = jax.grad(lambda p: a2c.a2c_loss(p, None, data, key, nets, cfg)[0])(params)
-        tx = optax.chain(optax.clip_by_global_norm(0.5),
-                         optax.rmsprop(7e-4, decay=0.99, eps=1e-5))
-        upd, ref_state = tx.update(grads, opt_state, params)
-        return ours, optax.apply_updates(params, upd), ours_state, ref_state
+        ref, _ = _reference_step(grads, opt_state, params, clip_per_network)
+        return ours, ref, ours_state, metrics, grads
 
     params = PARAMS
     for _ in range(3):
-        ours, ref, opt_state, _ = both(params, opt_state)
+        ours, ref, opt_state, metrics, grads = both(params, opt_state)
         for a, b in zip(jax.tree_util.tree_leaves(ours), jax.tree_util.tree_leaves(ref)):
             np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-8)
         assert not np.allclose(ours.policy["mu"], params.policy["mu"])
+        np.testing.assert_allclose(metrics["policy_grad_norm"], optax.tree_utils.tree_norm(grads.policy), rtol=1e-6)
+        np.testing.assert_allclose(metrics["value_grad_norm"], optax.tree_utils.tree_norm(grads.value), rtol=1e-6)
+        sigma = lambda p: jax.nn.softplus(p["s"]) + 0.001  # noqa: E731
+        np.testing.assert_allclose(metrics["policy_kl"], jnp.sum(  # exact KL of two diagonal Gaussians
+            jnp.log(sigma(ours.policy) / sigma(params.policy))
+            + (sigma(params.policy) ** 2 + (params.policy["mu"] - ours.policy["mu"]) ** 2)
+            / (2 * sigma(ours.policy) ** 2) - 0.5), rtol=1e-3, atol=1e-6)
         params = ours
+
+
+def test_the_policy_step_does_not_depend_on_the_size_of_the_value_loss():
+    """The critic's gradient must not set the actor's step: one update's policy change is the same whether the
+    value loss's gradient is small or 1000 x larger (its coefficient), while the value step follows its own."""
+    nets = _bandit_networks(tanh=True)
+    data, _ = _bandit_batch(PARAMS.policy["mu"], 1.0, lambda u: -jnp.sum(u**2, -1), 64, jax.random.PRNGKey(5))
+    key = jax.random.PRNGKey(6)
+
+    def step(vf_loss_coefficient):
+        cfg = a2c.A2CConfig(vf_loss_coefficient=vf_loss_coefficient)
+        new, _, _ = a2c.update(cfg, nets, PARAMS, a2c.init_opt_state(cfg, PARAMS), None, data, key)
+        return jax.tree_util.tree_map(lambda a, b: a - b, new, PARAMS)
+
+    small, large = step(0.5), step(500.0)
+    for a, b in zip(jax.tree_util.tree_leaves(small.policy), jax.tree_util.tree_leaves(large.policy)):
+        np.testing.assert_allclose(a, b, rtol=1e-6)
+    assert float(optax.tree_utils.tree_norm(small.policy)) > 1e-4
+
+
+def test_a2c_learns_the_probe_with_large_rewards_and_op3_sized_networks():
+    """Returns of hundreds (rewards x 50, like OP3's fall penalty) and the OP3 networks (~350k parameters, so
+    the clipped gradients are in RMSprop's eps regime): A2C with its defaults still learns the probe task.
+    With one joint clip the value loss's gradient took the clip's whole norm and the policy stayed random."""
+    from op3mjx import networks
+    from op3mjx.algos import probe
+    random_return = probe.random_policy_return(episode_length=20)
+    _, _, history = probe.train_probe("a2c", 48_000, num_evals=5, learning_rate=7e-4, reward_scaling=50.0,
+                                      network_factory=networks.network_factory(networks.NetworkConfig()))
+    final = history[-1][2]
+    assert final > 0.5 * random_return, (final, random_return, history)
 
 
 @pytest.mark.parametrize("initial_scale", [0.0, 1.0])

@@ -301,6 +301,23 @@ def test_configs_stored_before_eulerdamp_existed_keep_it_on(tmp_path, nothing_bu
     assert typed_config.from_dict(env_lib.EnvConfig, train._identity(plan)["env_config"], "env") == plan.env_config
 
 
+def test_a2c_runs_stored_before_clip_per_network_existed_clipped_jointly(tmp_path, nothing_built):
+    """A2C runs written before A2CConfig.clip_per_network clipped the policy's and value's gradients jointly:
+    a --resume of one with today's default (per network) is refused, with the old setting it is accepted."""
+    def plan(*overrides):
+        return run_config.validate(run_config.RunConfig(algo="a2c", preprocess="raw", terrain="flat", num_envs=4,
+                                                        timesteps=100, seed=0, out_dir=str(tmp_path / "run"),
+                                                        resume=True, algo_overrides=overrides))
+    old = plan(("clip_per_network", "false"))
+    identity = train._identity(old)
+    del identity["algo_config"]["clip_per_network"]
+    (tmp_path / "run").mkdir()
+    run_io.write_json(tmp_path / "run" / "config.json", {"format": networks.FORMAT, "identity": identity})
+    with pytest.raises(typed_config.RunConfigError, match="clip_per_network: False in the run dir, True now"):
+        train._inspect_out_dir(plan())
+    assert train._inspect_out_dir(old).start_update == 0
+
+
 def test_bad_input_exit_code_through_the_real_cli(tmp_path):
     proc = _cli(_args(tmp_path, "--set", "learnin_rate=1"))
     assert proc.returncode == 2 and "unknown ppo hyperparameter 'learnin_rate'" in proc.stdout, proc.stdout[-3000:]
