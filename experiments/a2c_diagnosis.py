@@ -23,7 +23,9 @@ episodes are spread over their length and falls are in the batch), then measures
   batch's env groups (`gradients_at_scale`);
 * with `--train-updates N`, N updates of real A2C training (`op3mjx.algos.loop`, the same seed and envs) per
   setting of `TRAIN_SETTINGS`: per update the losses, each network's gradient norm, the step's KL and
-  the training episodes' return.
+  the training episodes' return;
+* with `--probe-seeds N`, the same two settings trained on the PointMass probe with the OP3 networks,
+  rewards x1 and x50 (`probe_curves`).
 
     python -m experiments.a2c_diagnosis --num-envs 128 --terrain paper_x4 --batch /tmp/a2c_batch.pkl \\
         --out results/a2c_diagnosis/paper_x4_raw_128.json [--train-updates 30]
@@ -256,6 +258,24 @@ def train_curves(env_config: env_lib.EnvConfig, num_envs: int, updates: int, see
     return rows
 
 
+def probe_curves(seeds: tuple[int, ...], reward_scalings: tuple[float, ...], timesteps: int) -> dict:
+    """{(setting, reward scaling, seed): training episodes' mean returns at 5 points} of A2C on the PointMass
+    probe (`op3mjx.algos.probe`, 32 envs) with the OP3 networks, for the settings of `TRAIN_SETTINGS`;
+    a uniformly random policy scores ~ -20, a good one ~ -2."""
+    from op3mjx.algos import probe
+    factory = networks_lib.network_factory(networks_lib.NetworkConfig())
+    out = {}
+    for name in TRAIN_SETTINGS:
+        for scaling in reward_scalings:
+            for seed in seeds:
+                _, _, history = probe.train_probe(
+                    "a2c", timesteps, seed=seed, num_evals=6, network_factory=factory,
+                    **{**SETTINGS[name], "learning_rate": a2c.A2CConfig().learning_rate,
+                       "reward_scaling": scaling})
+                out[f"{name} | rewards x{scaling:g} | seed {seed}"] = [h[2] for h in history]
+    return out
+
+
 # ------------------------------------------------------------------------------------------- CLI ---
 
 GROUPS = 8  # env groups for the gradient-noise estimate
@@ -271,6 +291,7 @@ SETTINGS = {  # name -> A2CConfig overrides
 }
 SCALE_SETTINGS = ("joint clip (grid)", "joint clip, course recipe")
 TRAIN_SETTINGS = ("joint clip (grid)", "per-network clip (default)")
+PROBE_TIMESTEPS = 60_000
 
 
 def diagnose(batch: Batch, settings: dict, steps: int, seed: int) -> dict:
@@ -333,6 +354,8 @@ def main(argv=None) -> int:
     ap.add_argument("--warmup", type=int, default=1, help="unrolls before the measured one")
     ap.add_argument("--steps", type=int, default=8, help="successive A2C updates on the batch")
     ap.add_argument("--train-updates", type=int, default=0, help="real A2C updates per TRAIN_SETTINGS entry")
+    ap.add_argument("--probe-seeds", type=int, default=0,
+                    help="also train A2C on the PointMass probe with seeds 0..N-1 (rewards x1 and x50)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--batch", type=Path, help="cache of the collected batch (pickle; written if missing)")
     ap.add_argument("--out", type=Path, help="write the report as JSON here")
@@ -352,7 +375,12 @@ def main(argv=None) -> int:
     if a.train_updates:
         report["training"] = {name: train_curves(env_config, a.num_envs, a.train_updates, a.seed, SETTINGS[name])
                               for name in TRAIN_SETTINGS}
-        print(format_training(report["training"]))
+        print(format_training(report["training"]), flush=True)
+    if a.probe_seeds:
+        report["probe"] = probe_curves(tuple(range(a.probe_seeds)), (1.0, 50.0), PROBE_TIMESTEPS)
+        print(f"\nA2C on the PointMass probe, OP3 networks, training return at {PROBE_TIMESTEPS // 5} env-step "
+              "intervals:\n" + "\n".join(f"- {k}: " + ", ".join(f"{r:.2f}" for r in v)
+                                         for k, v in report["probe"].items()))
     if a.out is not None:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(json.dumps(report, indent=1))

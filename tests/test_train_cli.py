@@ -608,7 +608,7 @@ def test_init_std_sets_the_warm_start_exploration_std(tiny_run, tmp_path, capsys
         rc = train.main([str(x) for x in TINY + ["--out", tmp_path / "refused", *extra]])
         err = capsys.readouterr().err
         assert rc == 2 and re.search(message, err), err
-    for extra, message in ((["--start-at-action", "0.3,0,0,0,-0.3,x"], r"comma-separated numbers"),
+    for extra, message in ((["--start-at-action", "0.3,0,0,0,-0.3,x"], r"comma-separated finite numbers"),
                            (["--start-at-action", "0,0,0,0,0,0", "--start-at-default-gait"], r"not allowed with")):
         with pytest.raises(SystemExit) as exit_info:  # argparse's own errors
             train.main([str(x) for x in TINY + ["--out", tmp_path / "refused", *extra]])

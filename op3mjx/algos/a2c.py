@@ -27,7 +27,8 @@ linear in g (a clipped norm of 0.5 spread over the OP3 networks' ~380k
 parameters is ~1e-3 each), so A2C is then normalised gradient descent whose
 step length is shared between the two networks in proportion to their
 gradient norms; with OP3's returns (a fall costs ~50) the value loss is ~1e3
-and takes most of it, and the policy's share grows as the critic's error falls.
+and its gradient, whose norm grows as the critic trains, takes most of that
+length, until the policy hardly moves.
 ``experiments/a2c_diagnosis.py`` measures these parts on a rollout batch.
 The mean-square estimate starts at ``rms_initial_scale``: 0 (optax's and
 PyTorch's convention, the default) makes the first step of every parameter
