@@ -33,7 +33,7 @@ from op3mjx import deploy, evaluate, gait, scene
 from op3mjx.env import EnvConfig
 
 REPO = Path(__file__).resolve().parent.parent
-POLICIES = REPO / "assets" / "policies"
+POLICIES = REPO / "results" / "warm_start" / "policies"  # the clone-era policies whose numbers are recorded
 STEP_SCHEDULE = REPO / "results" / "oracle_gait_search" / "paper_x4.json"
 OFFSETS_41 = tuple(float(x) for x in np.round(np.linspace(-0.05, 0.05, 41), 4))  # m, 2.5 mm apart
 OFFSETS_11 = tuple(float(x) for x in np.round(np.linspace(-0.05, 0.05, 11), 4))  # m, 1 cm apart
@@ -130,7 +130,7 @@ def spread(values: Sequence[float], n: int) -> list[float]:
 
 
 def policy_successes(name: str, terrain: str) -> Callable[[int], int]:
-    """n native MuJoCo episodes of the shipped policy assets/policies/<name> on `terrain`, in the physics it
+    """n native MuJoCo episodes of the archived policy results/warm_start/policies/<name> on `terrain`, in the physics it
     was trained in: how many reach the finish line."""
     def measure(episodes: int) -> int:
         policy = deploy.Policy.load(POLICIES / name)

@@ -60,7 +60,7 @@ import numpy as np
 from op3mjx import deploy, evaluate, gait, randomize, rollout, run_config, scene
 from op3mjx.env import EnvConfig, OP3Env
 
-POLICY_DIR = Path(__file__).resolve().parent.parent / "assets" / "policies" / "ppo_paper_x4"  # gait mapping only
+POLICY_DIR = Path(__file__).resolve().parent.parent / "assets" / "policies" / "ppo_course_gpu"  # gait mapping only
 
 
 class OracleSchedule:

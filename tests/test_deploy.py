@@ -536,12 +536,12 @@ def test_evaluate_cli_rejects_bad_stochastic_or_randomize(zero_policy_dir, capsy
     assert changed == dataclasses.replace(RandomizationConfig(), platform_height_scale=(0.05, 1.25))
 
 
-COMMITTED_POLICY = REPO / "assets" / "policies" / "ppo_paper_x4"
+COMMITTED_POLICY = REPO / "assets" / "policies" / "ppo_course_gpu"
 
 
 def test_committed_policy_outwalks_the_default_gait_on_paper_x4(zero_policy_dir):
-    """The shipped GPU-trained PPO policy, closed loop in native MuJoCo: it gets further up the x4
-    staircase than the open-loop default gait (which falls at the first edge)."""
+    """The shipped PPO policy (from scratch on random courses), closed loop in native MuJoCo: it gets further up
+    the x4 staircase than the open-loop default gait (which falls at the first edge)."""
     trained = evaluate.evaluate_mujoco(deploy.Policy.load(COMMITTED_POLICY), "paper_x4", episodes=3, seed=0)
     default = evaluate.evaluate_mujoco(deploy.Policy.load(zero_policy_dir), "paper_x4", episodes=3, seed=0)
     assert not trained.nonfinite.any()
@@ -560,9 +560,10 @@ OLD_PHYSICS = scene.SimConfig(iterations=2, eulerdamp=True)  # the default befor
     ("clone_flat_and_paper_x4", "imitation", OLD_PHYSICS),
     ("ppo_flat_and_paper_x4", "ppo", OLD_PHYSICS),
 ])
-def test_shipped_policy_loads_with_its_algorithm_and_physics(name, algo, sim):
-    """Each shipped policy loads and is evaluated in the physics it was trained in. How often each crosses is a
-    research number, re-measured by `python -m experiments.check_results`, not tested here."""
-    policy = deploy.Policy.load(REPO / "assets" / "policies" / name)
+def test_archived_policy_loads_with_its_algorithm_and_physics(name, algo, sim):
+    """Each archived clone-era policy (results/warm_start/policies) loads and is evaluated in the physics it was
+    trained in. How often each crosses is a research number, re-measured by `python -m
+    experiments.check_results`, not tested here."""
+    policy = deploy.Policy.load(REPO / "results" / "warm_start" / "policies" / name)
     assert policy.algo == algo
     assert evaluate.env_config_for(policy).sim == sim

@@ -11,7 +11,7 @@ import pytest
 from experiments import robustness as cli
 from op3mjx import robustness, scene
 
-POLICY = Path(__file__).resolve().parent.parent / "assets" / "policies" / "ppo_paper_x4"
+POLICY = Path(__file__).resolve().parent.parent / "assets" / "policies" / "ppo_course_gpu"
 
 
 def test_heldout_terrains_permute_and_scale_the_training_heights():
