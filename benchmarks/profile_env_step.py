@@ -55,7 +55,7 @@ def part_steps(env: env_lib.OP3Env) -> dict:
     def physics_sensor(carry):
         states, keys = carry
         ctrl = jnp.broadcast_to(states.pipeline_state.ctrl[:, None], (states.obs.shape[0], window_len, env.sys.nu))
-        data, window = jax.vmap(env._simulate)(states.pipeline_state, ctrl)[:2]
+        data, window = jax.vmap(env._simulate, in_axes=(None, 0, 0))(env.sys, states.pipeline_state, ctrl)[:2]
         # Feed the window back (a tiny time shift) so XLA cannot drop the sensor readout.
         data = data.replace(time=data.time + 1e-12 * window.sum(axis=(1, 2)))
         return states.replace(pipeline_state=data), keys

@@ -33,7 +33,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from experiments import paper_results as paper  # noqa: E402
-from experiments import tables  # noqa: E402
+from experiments import claims, tables  # noqa: E402
 from experiments.learning_curves import read_curve  # noqa: E402
 from op3mjx import run_io  # noqa: E402
 
@@ -230,7 +230,7 @@ def success_figure(out: Path, rows: Sequence[Mapping[str, Any]], baseline: Mappi
             est = agg.get((a, p), {}).get("success_rate")
             if est is not None:
                 grid[i, j] = est.mean
-                ax.text(j, i, f"{tables.fmt(est, 2)}\n(n = {agg[(a, p)]['n']})", ha="center", va="center",
+                ax.text(j, i, f"{claims.fmt(est, 2)}\n(n = {agg[(a, p)]['n']})", ha="center", va="center",
                         fontsize=9, color="k")
     im = ax.imshow(grid, vmin=0.0, vmax=1.0, cmap="RdYlGn", aspect="auto")
     ax.set_xticks(range(len(preps)), [paper.METHOD_LABELS.get(p, p) for p in preps])

@@ -8,7 +8,7 @@ preprocessing; "Fuzzy (type A)" / "Fuzzy (type B)" are our `fuzzy_a` / `fuzzy_b`
 stable-baselines' PPO, our `ppo`.
 
 The claims of section 4.1 ("Tables 3-5 present comparisons ...") that the sweep tests are listed in
-CLAIMS; `experiments.tables.claim_verdicts` computes their verdicts from numbers.
+CLAIMS; `experiments.claims.claim_verdicts` computes their verdicts from numbers.
 """
 
 from __future__ import annotations

@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.jax_cache:
         jax.config.update("jax_compilation_cache_dir", os.path.expanduser(args.jax_cache))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    from op3mjx import course, evaluate, robustness, scenarios
+    from op3mjx import course, evaluate, robustness, robustness_report, scenarios
     try:
         names = _split(args.scenarios) or list(scenarios.SCENARIOS)
         for name in names:
@@ -107,13 +107,13 @@ def main(argv: list[str] | None = None) -> int:
         report = robustness.run(subject, names, episodes=args.episodes, seed=args.seed, steps=args.steps,
                                 heldout=args.heldout, scales=scales, backend=args.backend,
                                 log=lambda m: print(f"[robustness] {m}", file=sys.stderr, flush=True),
-                                on_row=lambda partial: robustness.write(partial, out, args.note),
+                                on_row=lambda partial: robustness_report.write(partial, out, args.note),
                                 previous=previous, randomization=randomization,
                                 courses=course.heldout_suite(seed=args.course_seed) if args.courses else None)
     except (ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    paths = robustness.write(report, out, args.note)
+    paths = robustness_report.write(report, out, args.note)
     print(f"wrote {', '.join(str(p) for p in paths)} in {time.time() - started:.0f} s on {report['device']}")
     return 0
 

@@ -41,87 +41,27 @@ WalkingParam message fields in that module's units (`walking_param`; the mapping
 swing_right_left, init_z_offset = z_offset, init_y_offset = y_offset, x_move_amplitude = x_move,
 hip_pitch_offset in rad, y_move_amplitude = angle_move_amplitude = 0, arm_swing_gain in deg/mm).
 
-The policy folder (`policy.json` + `weights.npz`, schema version 1) is validated on load: a missing
-or truncated file, bad JSON, a missing key, another schema version, or weights whose shapes do not
-match the stated architecture raise `PolicyFormatError` (a ValueError) naming the file and the key.
-
-policy.json, schema version 1 (all lengths m, angles rad, times s, accelerations m/s^2):
-
-    format            "op3mjx-policy"
-    schema_version    1
-    algo              training algorithm name (informational)
-    network           type "mlp"; input_size; hidden_sizes [..]; output_size (= 2 x action size);
-                      activation (swish|silu|relu|tanh|elu|gelu (tanh approximation)|softplus|identity); activate_final false;
-                      layers [{kernel, bias, in, out}] (weights.npz keys; h = act(h @ kernel + bias),
-                      no activation after the last); output {distribution "tanh_normal",
-                      loc [0, A], scale [A, 2A] (pre-softplus), deterministic_action "tanh(loc)"}
-    normalizer        type "mean_std" (obs -> (obs - mean) / std, keys `mean`, `std` in weights.npz,
-                      `count` informational) or "identity"
-    observation       size; clip (every entry clipped to [-clip, clip] after non-finite -> 0);
-                      segments [{name, offset, size}]: features (the preprocessing output),
-                      [feature_history: the K-1 earlier windows' features, newest first, zeros before
-                      the first; the segment states windows = K-1], previous_action (clipped to [-1, 1]),
-                      swing_flag (+1 / -1), optionally gait_step (2 k / episode_steps - 1; the segment
-                      states episode_steps), optionally proprio (size 20; the segment states its names,
-                      op3mjx.proprio.PROPRIO_NAMES, and contact_height_m)
-    preprocessing     name (raw|wavelet|fuzzy_a|fuzzy_b), params {field: value} of its dataclass in
-                      op3mjx.preprocess, output_size
-    window            length 128, axes [x, y, z], units "m/s^2", sensor, sample_period_s
-    action            size 6; names; units; default, lower, upper (SI); rule "piecewise_linear":
-                      a = clip(nan_to_num(a), -1, 1); value = default + a (upper - default) for a >= 0,
-                      default + a (default - lower) for a < 0 (a = 0 is the default gait)
-    gait              base {all 18 GaitParams fields, SI}: the fields the policy does not set keep
-                      these values; units {field: unit}
-    timing            period_time_s, gait_step_s, physics_dt_s, physics_steps_per_gait_step (128),
-                      step_start_phases_s [T/4, 3T/4], first_step_phase_s, start_sequence (text)
-    env               the training EnvConfig (terrain, preprocess, step_length, episode_steps,
-                      start_x_noise, walking/fall heights, fall_tilt_deg, obs_clip, reward, sim)
-    weights           file "weights.npz", sha256 of it
-    onnx              null, or {file, input, output, opset}: normaliser + MLP + tanh(loc), float32
-    provenance        created (UTC), op3mjx commit, source (run dir or "params"), package versions
+The policy folder (`policy.json` + `weights.npz`) is validated on load; its schema and the errors are in
+`op3mjx.policy_format`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import math
 import numbers
-import zipfile
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 
 from op3mjx import preprocess, proprio as proprio_lib, walking_param
+from op3mjx.policy_format import (ACTIVATIONS, FORMAT, ONNX_FILE, POLICY_FILE, SCHEMA_VERSION, WEIGHTS_FILE,
+                                  PolicyFormatError, Spec, format_error, is_kind, read_spec, read_weights)
 
-FORMAT = "op3mjx-policy"
-SCHEMA_VERSION = 1
-POLICY_FILE = "policy.json"
-WEIGHTS_FILE = "weights.npz"
-ONNX_FILE = "policy.onnx"
-
-
-class PolicyFormatError(ValueError):
-    """The policy folder is missing, truncated, of another schema version or inconsistent."""
-
-
-def _sigmoid(x):
-    return 0.5 * (1.0 + np.tanh(0.5 * x))
-
-
-ACTIVATIONS = {
-    "swish": lambda x: x * _sigmoid(x),
-    "silu": lambda x: x * _sigmoid(x),
-    "relu": lambda x: np.maximum(x, 0.0),
-    "tanh": np.tanh,
-    "elu": lambda x: np.where(x > 0, x, np.expm1(np.minimum(x, 0.0))),
-    "softplus": lambda x: np.logaddexp(x, 0.0),
-    # flax.linen.gelu / jax.nn.gelu default: the tanh approximation.
-    "gelu": lambda x: 0.5 * x * (1.0 + np.tanh(math.sqrt(2.0 / math.pi) * (x + 0.044715 * x ** 3))),
-    "identity": lambda x: x,
-}
+# the runtime's API; the folder's format names come from op3mjx.policy_format
+__all__ = ["Policy", "GaitCommand", "PolicyFormatError", "FORMAT", "SCHEMA_VERSION", "POLICY_FILE", "WEIGHTS_FILE",
+           "ONNX_FILE", "ACTIVATIONS"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -158,109 +98,22 @@ class GaitCommand:
                 "walking_param": dict(self.walking_param)}
 
 
-def _fail(where: str, message: str) -> PolicyFormatError:
-    return PolicyFormatError(f"{where}: {message}")
-
-
-class _Spec:
-    """Typed access to policy.json with errors that name the key."""
-
-    def __init__(self, data: Any, where: str):
-        self.data, self.where = data, where
-
-    def get(self, dotted: str, kind=None):
-        node = self.data
-        walked = []
-        for part in dotted.split("."):
-            walked.append(part)
-            if not isinstance(node, Mapping):
-                raise _fail(self.where, f"key '{'.'.join(walked[:-1])}' must be an object")
-            if part not in node:
-                raise _fail(self.where, f"missing key '{'.'.join(walked)}'")
-            node = node[part]
-        if kind is not None and not _is_kind(node, kind):
-            raise _fail(self.where, f"key '{dotted}' must be {_kind_name(kind)}, got {node!r:.80}")
-        return node
-
-    def floats(self, dotted: str, size: int | None = None) -> np.ndarray:
-        value = self.get(dotted, list)
-        if not all(_is_kind(v, float) for v in value):
-            raise _fail(self.where, f"key '{dotted}' must be a list of numbers")
-        if size is not None and len(value) != size:
-            raise _fail(self.where, f"key '{dotted}' must have {size} entries, got {len(value)}")
-        arr = np.asarray(value, np.float64)
-        if not np.all(np.isfinite(arr)):
-            raise _fail(self.where, f"key '{dotted}' has non-finite entries")
-        return arr
-
-
-def _is_kind(value, kind) -> bool:
-    if kind is int:
-        return isinstance(value, numbers.Integral) and not isinstance(value, bool)
-    if kind is float:
-        return isinstance(value, numbers.Real) and not isinstance(value, bool)
-    return isinstance(value, kind)
-
-
-def _kind_name(kind) -> str:
-    return {int: "an integer", float: "a number", str: "a string", list: "a list", dict: "an object",
-            bool: "true or false"}.get(kind, str(kind))
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
-def _read_spec(directory: Path) -> dict:
-    if not directory.exists():
-        raise PolicyFormatError(f"policy folder {directory} does not exist")
-    if not directory.is_dir():
-        raise PolicyFormatError(f"{directory} is not a folder (expected a policy folder with {POLICY_FILE})")
-    path = directory / POLICY_FILE
-    if not path.is_file():
-        raise PolicyFormatError(f"{path}: missing (not a policy folder written by op3mjx.export?)")
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise _fail(str(path), f"not valid JSON ({err}); the file is truncated or corrupt") from None
-    if not isinstance(data, dict):
-        raise _fail(str(path), "must hold a JSON object")
-    return data
-
-
-def _read_weights(path: Path, expected_sha: str | None) -> dict[str, np.ndarray]:
-    if not path.is_file():
-        raise PolicyFormatError(f"{path}: missing")
-    if expected_sha is not None and _sha256(path) != expected_sha:
-        raise _fail(str(path), "sha256 does not match policy.json 'weights.sha256' "
-                               "(truncated, corrupt or from another export)")
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            return {k: np.asarray(npz[k]) for k in npz.files}
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as err:
-        raise _fail(str(path), f"cannot be read as .npz ({err}); truncated or corrupt") from None
-
-
 class Policy:
     """An exported policy: observation construction, normaliser, MLP and action-to-gait mapping in NumPy."""
 
     def __init__(self, spec: dict, weights: Mapping[str, np.ndarray], directory: Path | None = None):
         where = str(directory / POLICY_FILE) if directory is not None else POLICY_FILE
         wpath = str(directory / WEIGHTS_FILE) if directory is not None else WEIGHTS_FILE
-        s = _Spec(spec, where)
+        s = Spec(spec, where)
         self.directory = directory
         self.spec = spec
 
         fmt = s.get("format", str)
         if fmt != FORMAT:
-            raise _fail(where, f"format is {fmt!r}, expected {FORMAT!r}")
+            raise format_error(where, f"format is {fmt!r}, expected {FORMAT!r}")
         version = s.get("schema_version", int)
         if version != SCHEMA_VERSION:
-            raise _fail(where, f"schema_version is {version}, this runtime reads version {SCHEMA_VERSION} "
+            raise format_error(where, f"schema_version is {version}, this runtime reads version {SCHEMA_VERSION} "
                                "(re-export the policy with a matching op3mjx)")
         self.algo = s.get("algo", str)
 
@@ -268,33 +121,33 @@ class Policy:
         self.action_size = s.get("action.size", int)
         names = s.get("action.names", list)
         if len(names) != self.action_size or not all(isinstance(n, str) for n in names):
-            raise _fail(where, f"key 'action.names' must list {self.action_size} names")
+            raise format_error(where, f"key 'action.names' must list {self.action_size} names")
         self.names = tuple(names)
         self.default = s.floats("action.default", self.action_size)
         self.lower = s.floats("action.lower", self.action_size)
         self.upper = s.floats("action.upper", self.action_size)
         rule = s.get("action.rule", str)
         if rule != "piecewise_linear":
-            raise _fail(where, f"action.rule {rule!r} is not supported (only 'piecewise_linear')")
+            raise format_error(where, f"action.rule {rule!r} is not supported (only 'piecewise_linear')")
         if not np.all((self.lower <= self.default) & (self.default <= self.upper)):
-            raise _fail(where, "action bounds must satisfy lower <= default <= upper for every parameter")
+            raise format_error(where, "action bounds must satisfy lower <= default <= upper for every parameter")
         base = s.get("gait.base", dict)
-        if not all(_is_kind(v, float) for v in base.values()):
-            raise _fail(where, "key 'gait.base' must map gait parameter names to numbers")
+        if not all(is_kind(v, float) for v in base.values()):
+            raise format_error(where, "key 'gait.base' must map gait parameter names to numbers")
         missing = [n for n in walking_param.GAIT_FIELDS + self.names if n not in base]
         if missing:
-            raise _fail(where, f"key 'gait.base' lacks gait parameter(s) {sorted(set(missing))}")
+            raise format_error(where, f"key 'gait.base' lacks gait parameter(s) {sorted(set(missing))}")
         self.base_gait = {k: float(v) for k, v in base.items()}
         for name, d in zip(self.names, self.default):
             if abs(self.base_gait[name] - d) > 1e-6 * max(1.0, abs(d)):
-                raise _fail(where, f"gait.base.{name} = {self.base_gait[name]} differs from its action.default {d}")
+                raise format_error(where, f"gait.base.{name} = {self.base_gait[name]} differs from its action.default {d}")
 
         # Timing.
         self.period_time = float(s.get("timing.period_time_s", float))
         self.dt = float(s.get("timing.physics_dt_s", float))
         self.steps_per_gait_step = s.get("timing.physics_steps_per_gait_step", int)
         if self.period_time <= 0 or self.dt <= 0 or self.steps_per_gait_step <= 0:
-            raise _fail(where, "timing values must be positive")
+            raise format_error(where, "timing values must be positive")
 
         # Preprocessing and observation layout.
         pre_name = s.get("preprocessing.name", str)
@@ -303,15 +156,15 @@ class Policy:
         try:
             self.preprocessor = preprocess.make_preprocessor(pre_name, **pre_params)
         except (ValueError, TypeError) as err:
-            raise _fail(where, f"preprocessing {pre_name!r}: {err}") from None
+            raise format_error(where, f"preprocessing {pre_name!r}: {err}") from None
         self.preprocessing = pre_name
         self.feature_size = self.preprocessor.output_size
         if s.get("preprocessing.output_size", int) != self.feature_size:
-            raise _fail(where, f"preprocessing.output_size {spec['preprocessing']['output_size']} does not "
+            raise format_error(where, f"preprocessing.output_size {spec['preprocessing']['output_size']} does not "
                                f"match {pre_name!r} with its params ({self.feature_size})")
         self.window_length = s.get("window.length", int)
         if getattr(self.preprocessor, "window_length", self.window_length) != self.window_length:
-            raise _fail(where, "window.length does not match preprocessing.params.window_length")
+            raise format_error(where, "window.length does not match preprocessing.params.window_length")
         self.obs_size = s.get("observation.size", int)
         self.obs_clip = float(s.get("observation.clip", float))
         segments = s.get("observation.segments", list)
@@ -321,8 +174,8 @@ class Policy:
         self.memory_windows = 1  # windows whose features the observation holds (feature_history: K - 1 more)
         if "feature_history" in named:
             self.memory_windows = named["feature_history"].get("windows", 0) + 1
-            if not (_is_kind(self.memory_windows, int) and self.memory_windows >= 2):
-                raise _fail(where, "observation segment feature_history needs a positive integer 'windows'")
+            if not (is_kind(self.memory_windows, int) and self.memory_windows >= 2):
+                raise format_error(where, "observation segment feature_history needs a positive integer 'windows'")
         history = self.feature_size * (self.memory_windows - 1)
         expected = [("features", 0, self.feature_size)]
         if history:
@@ -332,55 +185,55 @@ class Policy:
         if self.observes_gait_step:
             expected.append(("gait_step", self.feature_size + history + self.action_size + 1, 1))
             self.episode_steps = named["gait_step"].get("episode_steps")
-            if not (_is_kind(self.episode_steps, int) and self.episode_steps > 0):
-                raise _fail(where, "observation segment gait_step needs a positive integer 'episode_steps'")
+            if not (is_kind(self.episode_steps, int) and self.episode_steps > 0):
+                raise format_error(where, "observation segment gait_step needs a positive integer 'episode_steps'")
         self.observes_proprio = "proprio" in named  # the proprio segment: `act` needs proprio=(20,)
         if self.observes_proprio:
             expected.append(("proprio", sum(e[2] for e in expected), proprio_lib.PROPRIO_SIZE))
             if named["proprio"].get("names") != list(proprio_lib.PROPRIO_NAMES):
-                raise _fail(where, f"observation segment proprio must name its entries "
+                raise format_error(where, f"observation segment proprio must name its entries "
                                    f"{list(proprio_lib.PROPRIO_NAMES)}")
         got = [(g.get("name"), g.get("offset"), g.get("size")) if isinstance(g, dict) else g for g in segments]
         if got != [tuple(e) for e in expected]:
-            raise _fail(where, f"observation.segments {got} must be {expected}")
+            raise format_error(where, f"observation.segments {got} must be {expected}")
         total = expected[-1][1] + expected[-1][2]
         if self.obs_size != total:
             optional = (" + gait step 1" if self.observes_gait_step else "") \
                 + (f" + proprio {proprio_lib.PROPRIO_SIZE}" if self.observes_proprio else "")
-            raise _fail(where, f"observation.size {self.obs_size} != the segments' total {total} "
+            raise format_error(where, f"observation.size {self.obs_size} != the segments' total {total} "
                                f"(features {self.feature_size} x {self.memory_windows} windows + previous action "
                                f"{self.action_size} + swing flag 1{optional})")
 
         # Network.
         if s.get("network.type", str) != "mlp":
-            raise _fail(where, f"network.type {spec['network']['type']!r} is not supported (only 'mlp')")
+            raise format_error(where, f"network.type {spec['network']['type']!r} is not supported (only 'mlp')")
         activation = s.get("network.activation", str)
         if activation not in ACTIVATIONS:
-            raise _fail(where, f"network.activation {activation!r} is not one of {sorted(ACTIVATIONS)}")
+            raise format_error(where, f"network.activation {activation!r} is not one of {sorted(ACTIVATIONS)}")
         self.activation = activation
         if s.get("network.activate_final", bool):
-            raise _fail(where, "network.activate_final must be false")
+            raise format_error(where, "network.activate_final must be false")
         input_size = s.get("network.input_size", int)
         hidden = s.get("network.hidden_sizes", list)
         output_size = s.get("network.output_size", int)
         if input_size != self.obs_size:
-            raise _fail(where, f"network.input_size {input_size} != observation.size {self.obs_size}")
+            raise format_error(where, f"network.input_size {input_size} != observation.size {self.obs_size}")
         if output_size != 2 * self.action_size:
-            raise _fail(where, f"network.output_size {output_size} must be 2 x action.size (loc, scale)")
-        if not all(_is_kind(h, int) and h > 0 for h in hidden):
-            raise _fail(where, "network.hidden_sizes must be positive integers")
+            raise format_error(where, f"network.output_size {output_size} must be 2 x action.size (loc, scale)")
+        if not all(is_kind(h, int) and h > 0 for h in hidden):
+            raise format_error(where, "network.hidden_sizes must be positive integers")
         sizes = [input_size, *hidden, output_size]
         layers = s.get("network.layers", list)
         if len(layers) != len(sizes) - 1:
-            raise _fail(where, f"network.layers has {len(layers)} entries, hidden_sizes {hidden} need "
+            raise format_error(where, f"network.layers has {len(layers)} entries, hidden_sizes {hidden} need "
                                f"{len(sizes) - 1}")
         if s.get("network.output.distribution", str) != "tanh_normal":
-            raise _fail(where, "network.output.distribution must be 'tanh_normal'")
+            raise format_error(where, "network.output.distribution must be 'tanh_normal'")
         self.layers = []
         for i, layer in enumerate(layers):
             if not isinstance(layer, dict) or not isinstance(layer.get("kernel"), str) \
                     or not isinstance(layer.get("bias"), str):
-                raise _fail(where, f"network.layers[{i}] must name its 'kernel' and 'bias' arrays")
+                raise format_error(where, f"network.layers[{i}] must name its 'kernel' and 'bias' arrays")
             kernel = self._array(weights, layer["kernel"], (sizes[i], sizes[i + 1]), wpath, f"network.layers[{i}]")
             bias = self._array(weights, layer["bias"], (sizes[i + 1],), wpath, f"network.layers[{i}]")
             self.layers.append((kernel, bias))
@@ -391,22 +244,22 @@ class Policy:
             self.mean = self._array(weights, s.get("normalizer.mean", str), (self.obs_size,), wpath, "normalizer")
             self.std = self._array(weights, s.get("normalizer.std", str), (self.obs_size,), wpath, "normalizer")
             if not np.all(self.std > 0):
-                raise _fail(wpath, "normalizer std must be > 0 everywhere")
+                raise format_error(wpath, "normalizer std must be > 0 everywhere")
         elif norm == "identity":
             self.mean, self.std = np.zeros(self.obs_size), np.ones(self.obs_size)
         else:
-            raise _fail(where, f"normalizer.type {norm!r} is not 'mean_std' or 'identity'")
+            raise format_error(where, f"normalizer.type {norm!r} is not 'mean_std' or 'identity'")
 
     @staticmethod
     def _array(weights, key: str, shape: tuple, wpath: str, used_by: str) -> np.ndarray:
         if key not in weights:
-            raise _fail(wpath, f"missing array '{key}' (named by policy.json {used_by})")
+            raise format_error(wpath, f"missing array '{key}' (named by policy.json {used_by})")
         arr = weights[key]
         if arr.shape != tuple(shape):
-            raise _fail(wpath, f"array '{key}' has shape {arr.shape}, the architecture in policy.json "
+            raise format_error(wpath, f"array '{key}' has shape {arr.shape}, the architecture in policy.json "
                                f"needs {tuple(shape)}")
         if not np.issubdtype(arr.dtype, np.floating) or not np.all(np.isfinite(arr)):
-            raise _fail(wpath, f"array '{key}' must be finite floats")
+            raise format_error(wpath, f"array '{key}' must be finite floats")
         return arr.astype(np.float64)
 
     # ----- loading -----
@@ -414,22 +267,22 @@ class Policy:
     def load(cls, directory: str | Path) -> "Policy":
         """Reads and validates POLICY_DIR (policy.json + weights.npz)."""
         directory = Path(directory)
-        spec = _read_spec(directory)
-        s = _Spec(spec, str(directory / POLICY_FILE))
+        spec = read_spec(directory)
+        s = Spec(spec, str(directory / POLICY_FILE))
         # Check the version before anything else, so an old/new folder says so rather than "missing key".
         fmt, version = spec.get("format"), spec.get("schema_version")
         if fmt != FORMAT:
-            raise _fail(s.where, f"format is {fmt!r}, expected {FORMAT!r}")
+            raise format_error(s.where, f"format is {fmt!r}, expected {FORMAT!r}")
         if version != SCHEMA_VERSION:
-            raise _fail(s.where, f"schema_version is {version!r}, this runtime reads version {SCHEMA_VERSION} "
-                                 "(re-export the policy with a matching op3mjx)")
+            raise format_error(s.where, f"schema_version is {version!r}, this runtime reads version {SCHEMA_VERSION} "
+                               "(re-export the policy with a matching op3mjx)")
         wfile = s.get("weights.file", str)
         sha = spec["weights"].get("sha256")
         if sha is not None and not isinstance(sha, str):
-            raise _fail(s.where, "key 'weights.sha256' must be a string")
+            raise format_error(s.where, "key 'weights.sha256' must be a string")
         if Path(wfile).name != wfile:
-            raise _fail(s.where, f"weights.file {wfile!r} must be a file name inside the folder")
-        weights = _read_weights(directory / wfile, sha)
+            raise format_error(s.where, f"weights.file {wfile!r} must be a file name inside the folder")
+        weights = read_weights(directory / wfile, sha)
         return cls(spec, weights, directory)
 
     # ----- timing helper -----
@@ -483,7 +336,7 @@ class Policy:
             if gait_step is not None:
                 raise ValueError("this policy does not observe the gait step; drop gait_step")
             return []
-        if not (_is_kind(gait_step, int) and gait_step >= 0):
+        if not (is_kind(gait_step, int) and gait_step >= 0):
             raise ValueError(f"this policy observes the gait step: pass gait_step=k (an int >= 0, 0 at the first "
                              f"act), got {gait_step!r}")
         return [2.0 * gait_step / self.episode_steps - 1.0]

@@ -29,9 +29,9 @@ the features of the K-1 earlier windows, newest first, after the current ones (z
 (rad) and the two feet's contact flags (a sole site within 1 cm of the ground under it). So the order is
 features [++ feature_history] ++ previous action ++ swing flag [++ gait step] [++ proprio].
 
-Scenarios (`EnvConfig.scenario`, see `op3mjx.scenarios`): the vibrating platform's position and velocity
-are prescribed before every physics step; balls are parked at the start of a gait step when their flight
-is over and launched at a random physics step of it; a turn scenario fixes angle_move (the march in
+Scenarios (`EnvConfig.scenario`, see `op3mjx.scenarios`; their MJX side in `op3mjx.disturbances`): the
+vibrating platform's position and velocity are prescribed before every physics step; balls are parked at the
+start of a gait step when their flight is over and launched at a random physics step of it; a turn scenario fixes angle_move (the march in
 place of `reset` does not turn). Ground height for fall detection is read from the model (platform geoms
 plus the platform's displacement), so randomised platform heights (`op3mjx.randomize`) are followed.
 Random draws use `info['rng']`, split once per step when the scenario or IMU noise needs it.
@@ -40,7 +40,6 @@ Random draws use `info['rng']`, split once per step when the scenario or IMU noi
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import Any
 
 import jax
@@ -48,9 +47,8 @@ import jax.numpy as jnp
 import numpy as np
 from brax.envs.base import Env, State
 from mujoco import mjx
-from mujoco.mjx._src import support as mjx_support  # contact_force_dim: no public MJX equivalent
 
-from op3mjx import course, cpu_linalg, gait, preprocess, proprio, scenarios, scene, step_terms
+from op3mjx import course, cpu_linalg, disturbances, gait, preprocess, proprio, scenarios, scene, step_terms
 from op3mjx.randomize import RandomizationConfig
 
 cpu_linalg.use_chunked_lapack_on_cpu()  # before any MJX program compiles: jaxlib 0.10's batched LAPACK can hang
@@ -134,20 +132,6 @@ METRIC_NAMES = REWARD_TERMS + (
 IMPACT_METRIC = "ball_impulse"  # N s of normal contact impulse from balls on the robot (impact scenarios only)
 
 
-# MJX physics as a module-level jitted function of the model: every env on the same model (any episode
-# length, preprocessing or wrapper) then shares one trace of MJX, which costs seconds on a CPU (a second
-# env's vmapped step traces in 0.3 s instead of 4-6 s). XLA inlines the call: the compiled env step has
-# the same ops as with the model closed over.
-@functools.partial(jax.jit, static_argnames="acc_adr")
-def step_and_sample(sys: mjx.Model, data: mjx.Data, ctrl: jax.Array, acc_adr: int) -> tuple[mjx.Data, jax.Array]:
-    """Steps MJX once per row of ctrl (T, nu); returns the final data and the accelerometer reading after
-    every step (T, 3), m/s^2; acc_adr: the accelerometer's address in sensordata."""
-    def physics_step(d, c):
-        d = mjx.step(sys, d.replace(ctrl=c))
-        return d, d.sensordata[acc_adr:acc_adr + 3]
-    return jax.lax.scan(physics_step, data, ctrl)
-
-
 class OP3Env(Env):
     """OP3 gait-parameter control on one terrain (un-batched; wrap with brax's training wrappers)."""
 
@@ -176,21 +160,10 @@ class OP3Env(Env):
         m = self.mj_model
         self._platforms = np.array([m.geom(f"platform{i + 2}").id for i in range(len(self.terrain.heights))], np.int32)
         self._slot_half_height = np.asarray(self.mj_model.geom_size[self._platforms, 2], np.float32)
-        self._shaker = {a: (int(m.jnt_qposadr[m.joint(f"shaker_{a}").id]), int(m.jnt_dofadr[m.joint(f"shaker_{a}").id]))
-                        for a in (self.scenario.vibration.axes if self.scenario.vibration else ())}
+        self.shaker = disturbances.Shaker.of(m, self.scenario.vibration)
         self._imu = config.randomization is not None and (config.randomization.imu_noise_std > 0
                                                           or config.randomization.imu_bias_std > 0)
-        impacts = self.scenario.impacts
-        if impacts:
-            self._ball_qpos = int(m.jnt_qposadr[m.joint("ball0_free").id])
-            self._ball_dof = int(m.jnt_dofadr[m.joint("ball0_free").id])
-            if self._ball_qpos + 7 * impacts.count != m.nq or self._ball_dof + 6 * impacts.count != m.nv:
-                raise ValueError("the balls' free joints must be the model's last joints")
-            self._ball_geoms = jnp.array([m.geom(f"ball{i}").id for i in range(impacts.count)])
-            self._body_geoms = jnp.array([m.geom(g).id for g in scene.BODY_GEOMS])
-            self._trunk_geom = m.geom("trunk_collision").id
-            self._park = jnp.array([list(scene.park_position(i)) + [1.0, 0, 0, 0] for i in range(impacts.count)],
-                                   jnp.float32)
+        self.balls = disturbances.Balls.of(m, self.scenario.impacts, WINDOW) if self.scenario.impacts else None
 
     # ----- sizes -----
     @property
@@ -217,13 +190,11 @@ class OP3Env(Env):
         """Terrain height (m) under the point at course position x (m), from the platform geoms of `sys` (default
         the env's model; so randomised heights and drawn courses count) and, on the vibrating platform, its
         displacement in `qpos`."""
-        if "x" in self._shaker and qpos is not None:
-            x = x - qpos[self._shaker["x"][0]]
+        if qpos is not None:
+            x = x - self.shaker.offset("x", qpos)
         edges, tops = self._platform_profile(self.sys if sys is None else sys)
         ground = scene.height_at(edges, tops, x, jnp)
-        if "z" in self._shaker and qpos is not None:
-            ground = ground + qpos[self._shaker["z"][0]]
-        return ground
+        return ground if qpos is None else ground + self.shaker.offset("z", qpos)
 
     def _platform_profile(self, sys: mjx.Model) -> tuple[jax.Array, jax.Array]:
         """(edges (n + 1,), tops (n,)) in m of the model's back-to-back platform boxes."""
@@ -266,76 +237,11 @@ class OP3Env(Env):
             return ()
         return ("course_edges", "course_heights") + (("course_level",) if self.config.course.levels else ())
 
-    def _prescribe_platform(self, d: mjx.Data, freq: jax.Array, phase: jax.Array) -> mjx.Data:
-        """d with the vibrating platform's position and velocity at d.time (scenarios.vibration_state)."""
-        pos, vel = scenarios.vibration_state(self.scenario.vibration, freq, phase, d.time)
-        qadr = np.array([q for q, _ in self._shaker.values()])
-        vadr = np.array([v for _, v in self._shaker.values()])
-        return d.replace(qpos=d.qpos.at[qadr].set(pos), qvel=d.qvel.at[vadr].set(vel))
-
-    def _ball_force(self, sys: mjx.Model, d: mjx.Data) -> jax.Array:
-        """Total normal contact force (N) of the balls on the robot's body geoms."""
-        contact = d._impl.contact
-        force, idx = mjx_support.contact_force_dim(sys, d, 3)
-        g1, g2 = contact.geom[idx, 0], contact.geom[idx, 1]  # MJX may swap a pair's geoms
-        hit = ((jnp.isin(g1, self._ball_geoms) & jnp.isin(g2, self._body_geoms))
-               | (jnp.isin(g2, self._ball_geoms) & jnp.isin(g1, self._body_geoms)))
-        return jnp.sum(jnp.where(hit, force[:, 0], 0.0))
-
-    def _plan_launch(self, data: mjx.Data, info: dict, key: jax.Array) -> tuple[mjx.Data, dict, tuple]:
-        """Parks the balls whose flight is over and draws this gait step's launch.
-
-        Returns data, the ball info at the step's end, and (launch flag, physics-step index, ball qpos (7,) at its
-        address, ball qvel (6,), ball index)."""
-        cfg = self.scenario.impacts
-        n = cfg.count
-        parked = info["ball_age"] >= cfg.flight_steps
-        qpos = data.qpos[self._ball_qpos:].reshape(n, 7)
-        qvel = data.qvel[self._ball_dof:].reshape(n, 6)
-        qpos = jnp.where(parked[:, None], self._park, qpos)
-        qvel = jnp.where(parked[:, None], 0.0, qvel)
-        data = data.replace(qpos=data.qpos.at[self._ball_qpos:].set(qpos.reshape(-1)),
-                            qvel=data.qvel.at[self._ball_dof:].set(qvel.reshape(-1)))
-        k_go, k_sub, k_dir, k_speed = jax.random.split(key, 4)
-        go = jax.random.uniform(k_go) < cfg.launch_prob
-        sub = jax.random.randint(k_sub, (), 0, WINDOW)
-        direction = jax.random.uniform(k_dir, (), maxval=2 * jnp.pi)
-        speed = jax.random.uniform(k_speed, (), minval=cfg.speed[0], maxval=cfg.speed[1])
-        pos, vel = scenarios.aim_ball(data.geom_xpos[self._trunk_geom], direction, speed, cfg.launch_distance,
-                                      -float(self.mj_model.opt.gravity[2]))
-        ball = info["ball_next"]
-        age = jnp.where(go & (jnp.arange(n) == ball), 0, info["ball_age"])
-        info = {"ball_age": jnp.minimum(age + 1, cfg.flight_steps), "ball_next": jnp.where(go, (ball + 1) % n, ball)}
-        ball_qpos = jnp.concatenate([pos, jnp.array([1.0, 0.0, 0.0, 0.0])])
-        ball_qvel = jnp.concatenate([vel, jnp.zeros(3)])
-        return data, info, (go, sub, ball_qpos, ball_qvel, ball)
-
     def _simulate(self, sys: mjx.Model, data: mjx.Data, ctrl: jax.Array, vibration: tuple | None = None,
                   launch: tuple | None = None) -> tuple[mjx.Data, jax.Array, jax.Array]:
-        """Steps MJX model `sys` once per row of ctrl (128, 20); returns the final data, the (128, 3) acc window
-        and the balls' impulse on the robot (N s; 0 without balls).
-
-        vibration: (freq, phase) of the platform signal; launch: `_plan_launch`'s launch tuple."""
-        if vibration is None and launch is None:
-            data, window = step_and_sample(sys, data, ctrl, self._acc_adr)
-            return data, window, jnp.zeros(())
-
-        def disturbed_step(d, xs):
-            c, i = xs
-            if vibration is not None:
-                d = self._prescribe_platform(d, *vibration)
-            if launch is not None:
-                go, sub, ball_qpos, ball_qvel, ball = launch
-                now = go & (i == sub)
-                qpos = jax.lax.dynamic_update_slice(d.qpos, ball_qpos, (self._ball_qpos + 7 * ball,))
-                qvel = jax.lax.dynamic_update_slice(d.qvel, ball_qvel, (self._ball_dof + 6 * ball,))
-                d = d.replace(qpos=jnp.where(now, qpos, d.qpos), qvel=jnp.where(now, qvel, d.qvel))
-            d = mjx.step(sys, d.replace(ctrl=c))
-            force = self._ball_force(sys, d) if launch is not None else jnp.zeros(())
-            return d, (d.sensordata[self._acc_adr:self._acc_adr + 3], force)
-
-        data, (window, force) = jax.lax.scan(disturbed_step, data, (ctrl, jnp.arange(len(ctrl))))
-        return data, window, jnp.sum(force) * self.dt
+        """`disturbances.simulate` of MJX model `sys` with this env's sensor, platform and balls: the final data,
+        the (128, 3) acc window and the balls' impulse on the robot (N s)."""
+        return disturbances.simulate(sys, data, ctrl, self._acc_adr, self.shaker, vibration, self.balls, launch)
 
     def _sensed(self, window: jax.Array, info: dict, key: jax.Array) -> jax.Array:
         """The accelerometer window as observed: with IMU noise (per sample) and bias (info, drawn at reset)."""
@@ -399,9 +305,8 @@ class OP3Env(Env):
         if self.scenario.vibration is not None:
             vibration = scenarios.draw_vibration(self.scenario.vibration, k_vib)
             extra.update(vib_freq=vibration[0], vib_phase=vibration[1])
-        if self.scenario.impacts is not None:
-            cfg = self.scenario.impacts
-            extra.update(ball_age=jnp.full(cfg.count, cfg.flight_steps, jnp.int32), ball_next=jnp.zeros((), jnp.int32))
+        if self.balls is not None:
+            extra.update(self.balls.initial_info())
         if self._imu:
             extra["imu_bias"] = self.config.randomization.imu_bias_std * jax.random.normal(k_bias, (3,))
         # no mjx.forward first: mjx.step starts with one (a separate forward doubled the reset's compile time)
@@ -441,7 +346,7 @@ class OP3Env(Env):
         if self.scenario.vibration is not None:
             vibration = (info["vib_freq"], info["vib_phase"])
         if self.scenario.impacts is not None:
-            data, balls, launch = self._plan_launch(data, info, k_launch)
+            data, balls, launch = self.balls.plan_launch(data, info, k_launch)
             info.update(balls)
         data, window, impulse = self._simulate(sys, data, gait.joint_targets(params, times), vibration, launch)
 

@@ -17,7 +17,7 @@ import pytest
 from brax.training.acme import running_statistics, specs
 from brax.training.agents.ppo import networks as ppo_networks
 
-from op3mjx import deploy, evaluate, export, gait, preprocess, scene, walking_param
+from op3mjx import deploy, evaluate, export, gait, policy_format, preprocess, scene, walking_param
 from op3mjx.env import EnvConfig, OP3Env
 from op3mjx.randomize import RandomizationConfig
 
@@ -314,7 +314,7 @@ def _rewrite_weights(path: Path, fn, update_sha: bool = True) -> None:
     fn(arrays)
     np.savez(path / "weights.npz", **arrays)
     if update_sha:
-        _edit_json(path, lambda s: s["weights"].__setitem__("sha256", deploy._sha256(path / "weights.npz")))
+        _edit_json(path, lambda s: s["weights"].__setitem__("sha256", policy_format.sha256(path / "weights.npz")))
 
 
 def _del(dotted):

@@ -50,7 +50,7 @@ def test_acc_std_figure_draws_a_whisker_only_where_there_is_a_ci(tmp_path, monke
     rows.append({"algo": "ppo", "preprocess": "wavelet", "seed": 0, "acc_std_avg": 3.0})
     figures.acc_std_figure(tmp_path, rows, None)
     assert len(whiskers) == 1  # raw's three seeds; wavelet's one seed has no CI and so no whisker
-    ci = figures.tables.Estimate.of([2.0, 2.4, 2.2]).halfwidth
+    ci = figures.claims.Estimate.of([2.0, 2.4, 2.2]).halfwidth
     (lo, hi) = sorted(whiskers[0][:, 1])
     assert np.isclose(lo, 2.2 - ci) and np.isclose(hi, 2.2 + ci)
     assert sorted(labels) == ["n=1", "n=3"]

@@ -20,16 +20,19 @@ def memory_env():
     return OP3Env(EnvConfig(terrain="flat", preprocess="fuzzy_a", memory_windows=K, episode_steps=6))
 
 
-@pytest.fixture(scope="module")
-def two_steps(memory_env):
-    """Two envs (vmapped): reset and two steps under a constant action."""
-    env = memory_env
+def reset_and_two_steps(env: OP3Env, seed: int) -> list:
+    """Two envs (vmapped): the states after reset and after each of two steps under a constant action."""
     reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
     action = jnp.full((2, 6), 0.2)
-    states = [reset(jax.random.split(jax.random.PRNGKey(0), 2))]
+    states = [reset(jax.random.split(jax.random.PRNGKey(seed), 2))]
     for _ in range(2):
         states.append(step(states[-1], action))
     return states
+
+
+@pytest.fixture(scope="module")
+def two_steps(memory_env):
+    return reset_and_two_steps(memory_env, seed=0)
 
 
 def test_observation_holds_the_earlier_windows_newest_first(memory_env, two_steps):

@@ -16,6 +16,7 @@ from mujoco import mjx
 from op3mjx import deploy, evaluate, export, proprio, scene
 from op3mjx.env import EnvConfig, OP3Env, observation_size
 from test_deploy import make_params
+from test_memory_obs import reset_and_two_steps
 
 K = 2
 P = proprio.PROPRIO_SIZE
@@ -28,14 +29,7 @@ def proprio_env():
 
 @pytest.fixture(scope="module")
 def two_steps(proprio_env):
-    """Two envs (vmapped): reset and two steps under a constant action."""
-    env = proprio_env
-    reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
-    action = jnp.full((2, 6), 0.2)
-    states = [reset(jax.random.split(jax.random.PRNGKey(1), 2))]
-    for _ in range(2):
-        states.append(step(states[-1], action))
-    return states
+    return reset_and_two_steps(proprio_env, seed=1)
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from experiments import robustness as cli
-from op3mjx import robustness, scene
+from op3mjx import robustness, robustness_report, scene
 
 POLICY = Path(__file__).resolve().parent.parent / "assets" / "policies" / "ppo_course_gpu"
 
@@ -27,14 +27,14 @@ def test_heldout_terrains_permute_and_scale_the_training_heights():
 
 def test_report_for_the_committed_policy(tmp_path, capsys, monkeypatch):
     out = tmp_path / "report"
-    written, write = [], robustness.write
+    written, write = [], robustness_report.write
 
     def recording_write(report, out_dir, note=""):
         paths = write(report, out_dir, note)
         written.append((report, (Path(out_dir) / "report.md").read_text()))
         return paths
 
-    monkeypatch.setattr(robustness, "write", recording_write)
+    monkeypatch.setattr(robustness_report, "write", recording_write)
     code = cli.main([str(POLICY), "--scenarios", "turn_left", "--episodes", "2", "--steps", "2", "--heldout", "1",
                      "--scales", "0.5", "--out", str(out), "--jax-cache", ""])
     assert code == 0
@@ -104,11 +104,11 @@ def test_paired_acc_std_diff_and_the_verdict_it_gives():
 
     same = {"success_rate": 1.0, "no_fall_rate": 1.0}
     row = lambda diff, pol=same: {"policy": pol, "default": same, "acc_std_diff": diff}  # noqa: E731
-    assert robustness._verdict(row(diff)) == "same, policy smoother"
-    assert robustness._verdict(row({"mean": 0.2, "ci95": 0.05, "episodes": 8})) == "same, default smoother"
-    assert robustness._verdict(row({"mean": -0.02, "ci95": 0.05, "episodes": 8})) == "same"  # CI holds 0
-    assert robustness._verdict(row(None)) == "same"  # a report written before the difference was recorded
-    assert robustness._verdict(row(diff, {"success_rate": 0.5, "no_fall_rate": 1.0})) == "default as good or better"
+    assert robustness_report.verdict(row(diff)) == "same, policy smoother"
+    assert robustness_report.verdict(row({"mean": 0.2, "ci95": 0.05, "episodes": 8})) == "same, default smoother"
+    assert robustness_report.verdict(row({"mean": -0.02, "ci95": 0.05, "episodes": 8})) == "same"  # CI holds 0
+    assert robustness_report.verdict(row(None)) == "same"  # a report written before the difference was recorded
+    assert robustness_report.verdict(row(diff, {"success_rate": 0.5, "no_fall_rate": 1.0})) == "default as good or better"
 
 
 def test_bad_input_exits_2(tmp_path, capsys):

@@ -76,7 +76,7 @@ def _standing_acc(amplitude: float | None, key) -> tuple[np.ndarray, float]:
         return window, data.qpos
 
     window, qpos = run(key)
-    moved = abs(float(qpos[env._shaker["z"][0]])) if vib else 0.0
+    moved = abs(float(qpos[env.shaker.joints["z"][0]])) if vib else 0.0
     return np.asarray(window[128:]).std(axis=0), moved
 
 
@@ -102,8 +102,8 @@ def test_ball_aimed_at_the_robot_hits_it_and_one_aimed_away_does_not(ball_env):
 
     def launched(state, sign):
         data = state.pipeline_state
-        pos, vel = scenarios.aim_ball(data.geom_xpos[env._trunk_geom], jnp.float32(0.5), jnp.float32(2.0), 0.6)
-        adr, dof = env._ball_qpos, env._ball_dof
+        pos, vel = scenarios.aim_ball(data.geom_xpos[env.balls.trunk_geom], jnp.float32(0.5), jnp.float32(2.0), 0.6)
+        adr, dof = env.balls.qpos_adr, env.balls.dof_adr
         data = data.replace(qpos=data.qpos.at[adr:adr + 3].set(pos), qvel=data.qvel.at[dof:dof + 3].set(sign * vel))
         info = {**state.info, "ball_age": jnp.zeros(1, jnp.int32)}  # in flight: not re-parked
         return state.replace(pipeline_state=data, info=info)
@@ -127,16 +127,16 @@ def test_env_launches_balls_per_env_and_reparks_them():
                            scenario=scenarios.ScenarioConfig("balls", terrain="flat", impacts=cfg)))
     data = jax.jit(mjx.forward)(env.sys, mjx.make_data(env.sys).replace(qpos=env._stand_qpos))
     info = {"ball_age": jnp.array([1, 0], jnp.int32), "ball_next": jnp.int32(1)}
-    data = data.replace(qpos=data.qpos.at[env._ball_qpos + 7].set(1.0))  # ball 1 in flight at x = 1
-    plan = jax.jit(jax.vmap(env._plan_launch, in_axes=(None, None, 0)))
+    data = data.replace(qpos=data.qpos.at[env.balls.qpos_adr + 7].set(1.0))  # ball 1 in flight at x = 1
+    plan = jax.jit(jax.vmap(env.balls.plan_launch, in_axes=(None, None, 0)))
     out, balls, (go, sub, qpos, qvel, index) = plan(data, info, jax.random.split(jax.random.PRNGKey(1), 4))
     assert bool(go.all()) and (np.asarray(index) == 1).all()
     np.testing.assert_array_equal(balls["ball_next"], 0)
     np.testing.assert_array_equal(balls["ball_age"], [[1, 1]] * 4)  # capped at flight_steps
     park0 = np.asarray(scene.park_position(0))
-    np.testing.assert_allclose(out.qpos[:, env._ball_qpos:env._ball_qpos + 3], np.tile(park0, (4, 1)))  # parked
-    assert float(out.qpos[0, env._ball_qpos + 7]) == 1.0  # ball 1 flies on until the launch re-places it
-    trunk = np.asarray(data.geom_xpos[env._trunk_geom])
+    np.testing.assert_allclose(out.qpos[:, env.balls.qpos_adr:env.balls.qpos_adr + 3], np.tile(park0, (4, 1)))  # parked
+    assert float(out.qpos[0, env.balls.qpos_adr + 7]) == 1.0  # ball 1 flies on until the launch re-places it
+    trunk = np.asarray(data.geom_xpos[env.balls.trunk_geom])
     horizontal = np.linalg.norm(np.asarray(qpos[:, :2]) - trunk[:2], axis=1)
     np.testing.assert_allclose(horizontal, cfg.launch_distance, rtol=1e-5)
     assert len(set(np.round(np.asarray(qpos[:, 0]), 6))) == 4  # a different direction in every env

@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 
 from experiments import paper_results as paper
-from experiments import sweep, tables
+from experiments import claims, sweep, tables
 from op3mjx import deploy, networks, run_dir, run_io
 
 REPO = Path(__file__).resolve().parent.parent
@@ -83,27 +83,27 @@ def test_paper_tables_and_claim_quotes_match_the_study_text():
 # ----------------------------------------------------------------------------------- statistics ---
 
 def test_confidence_interval_is_t_based():
-    est = tables.Estimate.of([1.0, 2.0, 3.0])
+    est = claims.Estimate.of([1.0, 2.0, 3.0])
     assert est.mean == 2.0 and est.n == 3
     assert est.halfwidth == pytest.approx(4.302653 * 1.0 / math.sqrt(3), rel=1e-5)
-    two = tables.Estimate.of([1.0, 3.0])
+    two = claims.Estimate.of([1.0, 3.0])
     assert two.halfwidth == pytest.approx(12.706205 * math.sqrt(2) / math.sqrt(2), rel=1e-5)
-    one = tables.Estimate.of([1.5, None])
+    one = claims.Estimate.of([1.5, None])
     assert one.n == 1 and one.halfwidth is None
-    assert tables.fmt(one, 3) == "1.500" and tables.fmt(est, 2) == "2.00 ± 2.48"
-    assert tables.Estimate.of([None, float("nan")]) is None
+    assert claims.fmt(one, 3) == "1.500" and claims.fmt(est, 2) == "2.00 ± 2.48"
+    assert claims.Estimate.of([None, float("nan")]) is None
 
 
 def test_compare_welch():
-    lo, hi = tables.Estimate.of([1.0, 1.1, 0.9]), tables.Estimate.of([2.0, 2.1, 1.9])
-    assert tables.compare(lo, hi)[0] == "lower"
-    assert tables.compare(hi, lo)[0] == "higher"
-    wide = tables.Estimate.of([0.0, 4.0, 2.0])
-    assert tables.compare(wide, hi)[0] == "unresolved"
-    assert tables.compare(tables.Estimate.of([1.0]), hi)[0] == "unresolved"  # no CI with one seed
-    assert tables.compare(None, hi)[0] == "missing"
-    exact = tables.Estimate(1.0, 1, exact=True)
-    assert tables.compare(exact, tables.Estimate(1.1, 1, exact=True))[0] == "lower"
+    lo, hi = claims.Estimate.of([1.0, 1.1, 0.9]), claims.Estimate.of([2.0, 2.1, 1.9])
+    assert claims.compare(lo, hi)[0] == "lower"
+    assert claims.compare(hi, lo)[0] == "higher"
+    wide = claims.Estimate.of([0.0, 4.0, 2.0])
+    assert claims.compare(wide, hi)[0] == "unresolved"
+    assert claims.compare(claims.Estimate.of([1.0]), hi)[0] == "unresolved"  # no CI with one seed
+    assert claims.compare(None, hi)[0] == "missing"
+    exact = claims.Estimate(1.0, 1, exact=True)
+    assert claims.compare(exact, claims.Estimate(1.1, 1, exact=True))[0] == "lower"
 
 
 # ------------------------------------------------------------------------------ synthetic tables ---
@@ -195,12 +195,12 @@ def test_table_writer_puts_numbers_in_the_right_cells(tmp_path):
 
 def _verdicts(rows):
     agg = tables.aggregate(rows)
-    return {c["key"]: c["verdict"] for c in tables.claim_verdicts({k: v["acc_std_avg"] for k, v in agg.items()})}
+    return {c["key"]: c["verdict"] for c in claims.claim_verdicts({k: v["acc_std_avg"] for k, v in agg.items()})}
 
 
 def test_claims_on_the_papers_own_numbers_are_reproduced():
     assert set(_verdicts(_grid_rows()).values()) == {"reproduced"}
-    exact = {c["key"]: c["verdict"] for c in tables.claim_verdicts(tables.paper_estimates())}
+    exact = {c["key"]: c["verdict"] for c in claims.claim_verdicts(tables.paper_estimates())}
     assert set(exact.values()) == {"reproduced"}
 
 
@@ -232,7 +232,7 @@ def test_claims_contradicted_or_unresolved():
 def test_among_best_evidence_names_each_other_cell_once():
     """The rank claim's evidence splits the 11 other cells into lower / unresolved / higher, each once."""
     agg = tables.aggregate(_grid_rows(overrides={("trpo", "fuzzy_b"): +0.07}))
-    claim = {c["key"]: c for c in tables.claim_verdicts({k: v["acc_std_avg"] for k, v in agg.items()})}
+    claim = {c["key"]: c for c in claims.claim_verdicts({k: v["acc_std_avg"] for k, v in agg.items()})}
     evidence = claim["trpo_fuzzy_b_among_best"]["evidence"].split(" (best quarter")[0]
     groups = dict(part.split(": ", 1) for part in evidence.split("; ")[1:])
     assert list(groups) == ["significantly lower", "unresolved", "significantly higher"]

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments import figures, sweep, tables
+from experiments import claims, figures, sweep, tables
 from experiments import paper_results as paper
 from op3mjx import rollout, run_io
 
@@ -78,9 +78,9 @@ def test_table_writer_handles_cells_that_walk_in_no_episode_and_in_every_episode
     ppo = _md_rows(md, "PPO")
     walked = "Average, successful episodes"
     assert ppo["Original"][walked] == "no success" and ppo["Original"]["Success rate"] == "0.00 ± 0.00"
-    assert ppo["Original"]["Average"] == tables.fmt(tables.Estimate.of([2.0, 2.2]), 3)
+    assert ppo["Original"]["Average"] == claims.fmt(claims.Estimate.of([2.0, 2.2]), 3)
     # every episode walked: the successful episodes' Average is the all-episode one
-    assert ppo["Wavelet"][walked] == ppo["Wavelet"]["Average"] == tables.fmt(tables.Estimate.of([2.0, 2.2]), 3)
+    assert ppo["Wavelet"][walked] == ppo["Wavelet"]["Average"] == claims.fmt(claims.Estimate.of([2.0, 2.2]), 3)
     assert ppo["Wavelet"]["Success rate"] == "1.00 ± 0.00" and ppo["Wavelet"]["Distance (m)"] == "2.000 ± 0.000"
     assert ppo["Fuzzy (type A)"][walked] == "not recorded"  # it succeeded, but its summary predates the keys
     assert ppo["Fuzzy (type B)"][walked] == "1.500 (1 of 2 seeds)"
@@ -88,8 +88,8 @@ def test_table_writer_handles_cells_that_walk_in_no_episode_and_in_every_episode
     assert "at least 0.80" in walking and "**3 of the 4 cells are below the target.**" in walking
     assert "PPO + Original 0.000 (s0 0.000, s1 0.000)" in walking
     assert "PPO + Fuzzy (type B) 0.125 (s0 0.250, s1 0.000)" in walking and "PPO + Wavelet" not in walking
-    claims = _md_rows(md, "Claims")
-    verdict = claims["Wavelet lowers the std (Average) for every algorithm"]["Verdict (this sweep)"]
+    claim_rows = _md_rows(md, "Claims")
+    verdict = claim_rows["Wavelet lowers the std (Average) for every algorithm"]["Verdict (this sweep)"]
     assert verdict == "**inconclusive**; 1 of 2 cells walk; below the success target: PPO + Original", verdict
     # a lower target: the cells at 0.5 walk too
     low = tables.build_markdown(back, {}, success_target=0.5)
