@@ -309,13 +309,13 @@ def test_a2c_runs_stored_before_clip_per_network_existed_clipped_jointly(tmp_pat
                                                         timesteps=100, seed=0, out_dir=str(tmp_path / "run"),
                                                         resume=True, algo_overrides=overrides))
     old = plan(("clip_per_network", "false"))
-    identity = train._identity(old)
+    identity = run_dir.run_identity(old)
     del identity["algo_config"]["clip_per_network"]
     (tmp_path / "run").mkdir()
     run_io.write_json(tmp_path / "run" / "config.json", {"format": networks.FORMAT, "identity": identity})
     with pytest.raises(typed_config.RunConfigError, match="clip_per_network: False in the run dir, True now"):
-        train._inspect_out_dir(plan())
-    assert train._inspect_out_dir(old).start_update == 0
+        run_dir.inspect_out_dir(plan())
+    assert run_dir.inspect_out_dir(old).start_update == 0
 
 
 def test_bad_input_exit_code_through_the_real_cli(tmp_path):
