@@ -3,7 +3,7 @@
 The learned controller sees only the trunk accelerometer. This oracle sees the true trunk x and the
 platform edges: it walks with a `cruise` setting of the six policy parameters and switches to a `climb`
 setting for each gait step that starts with the next up-step edge between `near` and `far` m ahead of the
-trunk. Random search over (cruise, climb, near, far) in native MuJoCo (`op3mjx.evaluate.run_episode`, the
+trunk. Random search over (cruise, climb, near, far) in native MuJoCo (`op3mjx.native_episode.run_episode`, the
 env's episode rules), counting crossings from several start offsets. Reading: if the best oracle crosses
 reliably, the gait can do the task and a policy must get the edge timing from the accelerometer; if it
 cannot, no policy over these six parameters can either (see `constant_gait_search` for the constant case).
@@ -57,14 +57,14 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from op3mjx import deploy, evaluate, gait, randomize, rollout, run_config, scene
+from op3mjx import deploy, evaluate, gait, native_episode, randomize, rollout, run_config, scene
 from op3mjx.env import EnvConfig, OP3Env
 
 POLICY_DIR = Path(__file__).resolve().parent.parent / "assets" / "policies" / "ppo_course_gpu"  # gait mapping only
 
 
 class OracleSchedule:
-    """A stand-in for `deploy.Policy` in `evaluate.run_episode`: chooses each gait step's six parameters from
+    """A stand-in for `deploy.Policy` in `native_episode.run_episode`: chooses each gait step's six parameters from
     the true trunk x (read from the episode's MjData, which it gets through the frame callback) or, with
     `climb_at`, from the gait step's index alone (climb at those indices, 0 = the first step). With
     `stair_climb`, a terrain with up-steps uses that setting on the steps in `stair_climb_at` instead (a
@@ -167,7 +167,7 @@ def evaluate_candidate(policy, model, config: EnvConfig, candidate: dict, offset
         oracle = OracleSchedule(policy, terrain, candidate["cruise"], candidate["climb"], candidate["near"],
                                 candidate["far"], candidate.get("climb_at"), candidate.get("stair_climb"),
                                 tuple(candidate.get("stair_climb_at", ())))
-        ep = evaluate.run_episode(oracle, model, config, float(x0), frame_callback=oracle.frame)
+        ep = native_episode.run_episode(oracle, model, config, float(x0), frame_callback=oracle.frame)
         crossed += bool(ep.success)
         reached.append(float(oracle.data.qpos[0]))
         climbs += oracle.climb_steps

@@ -1,6 +1,6 @@
 """Proprioception at a gait step's end (`EnvConfig.proprio`, beyond the paper), written once for both backends.
 
-`OP3Env` (MJX, jax.numpy), `op3mjx.evaluate.run_episode` (native MuJoCo, NumPy) and a robot build the same
+`OP3Env` (MJX, jax.numpy), `op3mjx.native_episode.run_episode` (native MuJoCo, NumPy) and a robot build the same
 PROPRIO_SIZE = 20 vector; `xp` is the array namespace (numpy or jax.numpy). Layout (PROPRIO_NAMES):
 
   gravity_x/y/z   3   the gravity direction in the trunk (IMU site) frame, a unit vector: (0, 0, -1) upright,

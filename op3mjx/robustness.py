@@ -17,7 +17,7 @@ balls delivered (N s).
 
 Randomised robot (`randomization`): every case runs each episode in its own robot, terrain and IMU drawn by
 `op3mjx.randomize` (the training-time domain randomisation), the same draws for the policy and the default
-gait (same seed; on both backends the same robots, `op3mjx.evaluate.native_randomization`); without it the
+gait (same seed; on both backends the same robots, `op3mjx.native_episode.native_randomization`); without it the
 robot is the nominal one.
 """
 

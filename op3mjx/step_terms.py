@@ -1,6 +1,6 @@
 """What one env step means, written once for both backends: termination and the named reward terms.
 
-`OP3Env.step` (MJX, jax.numpy) and `op3mjx.evaluate.run_episode` (native MuJoCo, NumPy) both call `outcome`
+`OP3Env.step` (MJX, jax.numpy) and `op3mjx.native_episode.run_episode` (native MuJoCo, NumPy) both call `outcome`
 with the state at the end of a gait step; `xp` is the array namespace (numpy or jax.numpy). The terms are
 computed unscaled (`unscaled_terms`, units below) and scaled by name from `env.RewardConfig` (`scale`), so a
 new term or a changed scale lives in one place.

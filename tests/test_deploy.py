@@ -17,7 +17,7 @@ import pytest
 from brax.training.acme import running_statistics, specs
 from brax.training.agents.ppo import networks as ppo_networks
 
-from op3mjx import deploy, evaluate, export, gait, policy_format, preprocess, scene, walking_param
+from op3mjx import deploy, evaluate, export, gait, native_episode, policy_format, preprocess, scene, walking_param
 from op3mjx.env import EnvConfig, OP3Env
 from op3mjx.randomize import RandomizationConfig
 
@@ -509,7 +509,7 @@ def test_randomized_native_evaluation_runs_each_episode_in_the_mjx_draw(zero_pol
     model.actuator_biasprm[act, 1] *= 0.5
     offsets = evaluate.start_offsets(config, 2, 1)
     for i, x0 in enumerate(offsets):
-        ep = evaluate.run_episode(policy, model, config, float(x0), 2)
+        ep = native_episode.run_episode(policy, model, config, float(x0), 2)
         assert drawn.distance[i] == pytest.approx(ep.distance, abs=1e-6)  # float32 draws
     nominal = evaluate.evaluate_mujoco(policy, "flat", episodes=2, seed=1, num_steps=2)
     assert np.abs(drawn.distance - nominal.distance).max() > 1e-3

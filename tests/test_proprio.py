@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from op3mjx import deploy, evaluate, export, proprio, scene
+from op3mjx import deploy, evaluate, export, native_episode, proprio, scene
 from op3mjx.env import EnvConfig, OP3Env, observation_size
 from test_deploy import make_params
 from test_memory_obs import reset_and_two_steps
@@ -141,7 +141,7 @@ def test_native_evaluation_passes_the_step_end_proprio(policy_dir):
         np.testing.assert_allclose(command.observation[-P:], expected, atol=1e-6)
         seen.append(step)
 
-    episode = evaluate.run_episode(policy, model, config, 0.0, num_steps=3, on_step=check)
+    episode = native_episode.run_episode(policy, model, config, 0.0, num_steps=3, on_step=check)
     assert seen == list(range(episode.length)) and episode.length >= 1
 
 

@@ -134,7 +134,7 @@ def test_randomized_report_runs_every_episode_in_its_drawn_robot(tmp_path, capsy
 
     import mujoco
     import numpy as np
-    from op3mjx import deploy, evaluate
+    from op3mjx import deploy, evaluate, native_episode
     out, native = tmp_path / "randomized", tmp_path / "native"
     common = [str(POLICY), "--scenarios", "flat", "--episodes", "2", "--steps", "2", "--heldout", "0", "--jax-cache", "",
               "--randomize", "friction=none", "mass_scale=1,1", "kp_scale=0.5,0.5", "damping_scale=1,1",
@@ -156,7 +156,7 @@ def test_randomized_report_runs_every_episode_in_its_drawn_robot(tmp_path, capsy
     weak.actuator_gainprm[servos, 0] *= 0.5
     weak.actuator_biasprm[servos, 1] *= 0.5
     offsets = evaluate.start_offsets(config, 2, 0)
-    expected = np.mean([evaluate.run_episode(default, weak, config, float(x0), 2).distance for x0 in offsets])
+    expected = np.mean([native_episode.run_episode(default, weak, config, float(x0), 2).distance for x0 in offsets])
     nominal = evaluate.evaluate_mujoco(default, "flat", 2, 0, 2, config=config).distance.mean()
     assert native_row["default"]["mean_distance_m"] == pytest.approx(expected, abs=1e-6)
     assert row["default"]["mean_distance_m"] == pytest.approx(expected, abs=2e-3)  # MJX: the same robots
