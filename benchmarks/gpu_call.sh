@@ -32,11 +32,14 @@ while [ $# -ge 2 ]; do
   echo "=== rc=${PIPESTATUS[0]} after $(( $(date +%s) - t0 )) s"
   # after every command, so a call cut off by its own limit still brings back what was done; without
   # full training checkpoints (~0.9 GB at 8192 envs: that does not come back) but with the portable ones
-  # (the learner state alone, a few MB) of runs that did not finish, which a later call resumes from;
+  # (the learner state alone, a few MB) of runs that did not finish or were stopped by --time-budget, which a
+  # later call resumes from;
   # without the weights of finished runs (params.msgpack, 1.2-1.5 MB each: the sweep exported them to
   # policy_export/) and TensorBoard files, both ignored by git
   excl=(--exclude=log.txt --exclude=checkpoints --exclude=tb)
   while IFS= read -r d; do
+    # a run stopped by --time-budget wrote its summary too, but a later call resumes it: keep its state
+    grep -q '"stopped_by_time_budget": true' "$d/summary.json" && continue
     excl+=("--exclude=./${d#"$RES"/}/checkpoints_portable")
     [ -d "$d/policy_export" ] && excl+=("--exclude=./${d#"$RES"/}/params.msgpack")
   done < <(find "$RES" -name summary.json -printf '%h\n')
