@@ -26,6 +26,7 @@ class Cell:
     seed: int
     run_config: RunConfig
     record: bool  # writes records/<name>.npz for the figures
+    planned_env_steps: int  # env steps the validated run_config trains (whole updates)
 
     @property
     def name(self) -> str:
@@ -111,10 +112,10 @@ def make_plan(args: argparse.Namespace, preset_name: str) -> Plan:
                     checkpoint_every=settings["checkpoint_every"], num_evals=settings["num_evals"],
                     eval_seed=settings["eval_seed"])
                 try:
-                    validate(cfg)  # all of train.run's input checks, nothing built
+                    planned = validate(cfg).planned_env_steps  # all of train.run's input checks, nothing built
                 except ValueError as e:
                     raise SweepError(f"cell {cell_name(algo, prep, seed)}: {e}") from e
-                cells.append(Cell(algo, prep, seed, cfg, (algo, prep, seed) in record))
+                cells.append(Cell(algo, prep, seed, cfg, (algo, prep, seed) in record, planned))
     # first seed: the figures' cells, then the rest, so a cut-short sweep has its figures and one seed's
     # table; later seeds by preprocessing, then algorithm, then seed, so that on one machine a cell's
     # second seed finds the first's compiled training program in the compile cache, and every cell after

@@ -183,7 +183,7 @@ class _Progress:
         self.done = 0
         self.running: dict[str, tuple[Cell | None, float]] = {}
         self.durations: list[float] = []
-        self.planned = {c.name: validate(c.run_config).planned_env_steps for c in plan.cells}
+        self.planned = {c.name: c.planned_env_steps for c in plan.cells}
 
     def index(self, cell: Cell) -> int:
         return self.plan.cells.index(cell) + 1
