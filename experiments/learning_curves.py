@@ -5,7 +5,9 @@ wall-clock (compile included), one line per run dir, from each run's `metrics.cs
         [--target 0.8]
 
 Prints, per run, the first progress point whose training success reaches `--target` (env steps and seconds),
-or that it never did; a run resumed across sessions adds each session's time to the last.
+or that it never did; a run resumed across sessions adds each session's time to the last. Where the run had a
+progress evaluator (`--train-eval-envs N`; with `--course` it walks the terrain's own course, e.g. `paper_x4`)
+its success is drawn dashed and its time to the target printed too.
 """
 
 from __future__ import annotations
@@ -17,8 +19,9 @@ from pathlib import Path
 
 
 def read_curve(run_dir: str | Path) -> dict[str, list[float]]:
-    """{env_steps, wall_s, success_rate, episode_return} of the training rows of run_dir/metrics.csv; wall_s is
-    the run's total seconds (each resumed session's time added to the sessions before it)."""
+    """{env_steps, wall_s, success_rate, episode_return, eval_success_rate} of the training rows of
+    run_dir/metrics.csv; wall_s is the run's total seconds (each resumed session's time added to the sessions
+    before it); eval_success_rate is the progress evaluator's success, NaN where it did not run."""
     path = Path(run_dir) / "metrics.csv"
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found (expected an op3mjx.train run dir)")
@@ -26,7 +29,7 @@ def read_curve(run_dir: str | Path) -> dict[str, list[float]]:
         rows = [r for r in csv.DictReader(f) if r.get("source") == "train" and r.get("success_rate")]
     if not rows:
         raise ValueError(f"{path} has no training rows with a success rate")
-    out = {"env_steps": [], "wall_s": [], "success_rate": [], "episode_return": []}
+    out = {"env_steps": [], "wall_s": [], "success_rate": [], "episode_return": [], "eval_success_rate": []}
     offset, session, last = 0.0, None, 0.0
     for r in rows:
         if r["session"] != session:  # a resumed session's clock starts again at 0
@@ -36,12 +39,14 @@ def read_curve(run_dir: str | Path) -> dict[str, list[float]]:
         out["wall_s"].append(offset + last)
         out["success_rate"].append(float(r["success_rate"]))
         out["episode_return"].append(float(r["episode_return"]))
+        out["eval_success_rate"].append(float(r.get("eval_success_rate") or "nan"))
     return out
 
 
-def time_to(curve: dict[str, list[float]], target: float) -> tuple[float, float] | None:
-    """(env steps, wall s) of the first progress point with training success >= target, or None."""
-    for steps, wall, success in zip(curve["env_steps"], curve["wall_s"], curve["success_rate"]):
+def time_to(curve: dict[str, list[float]], target: float, key: str = "success_rate") -> tuple[float, float] | None:
+    """(env steps, wall s) of the first progress point whose `key` (training success, or the evaluator's
+    eval_success_rate) is >= target, or None."""
+    for steps, wall, success in zip(curve["env_steps"], curve["wall_s"], curve[key]):
         if success >= target:
             return steps, wall
     return None
@@ -54,16 +59,20 @@ def plot(curves: dict[str, dict[str, list[float]]], out: str | Path, title: str 
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharey="row")
     for label, c in curves.items():
+        evaluated = [i for i, v in enumerate(c["eval_success_rate"]) if v == v]
         for col, x in enumerate(("env_steps", "wall_s")):
-            axes[0, col].plot(c[x], c["success_rate"], marker=".", label=label)
+            line, = axes[0, col].plot(c[x], c["success_rate"], marker=".", label=label)
             axes[1, col].plot(c[x], c["episode_return"], marker=".", label=label)
+            if evaluated:
+                axes[0, col].plot([c[x][i] for i in evaluated], [c["eval_success_rate"][i] for i in evaluated],
+                                  ls="--", marker="x", color=line.get_color(), label=f"{label} (evaluator)")
     for col, xlabel in enumerate(("env steps (gait steps)", "wall-clock (s, compile included)")):
         axes[1, col].set_xlabel(xlabel)
         for row in range(2):
             axes[row, col].grid(alpha=0.3)
         if target is not None:
             axes[0, col].axhline(target, color="gray", ls="--", lw=0.8)
-    axes[0, 0].set_ylabel("training-episode success")
+    axes[0, 0].set_ylabel("success (solid: training episodes)")
     axes[1, 0].set_ylabel("training-episode return")
     axes[0, 0].set_ylim(-0.02, 1.02)
     axes[0, 0].legend(fontsize=8)
@@ -98,8 +107,13 @@ def main(argv: list[str] | None = None) -> int:
     for label, c in curves.items():
         hit = time_to(c, args.target)
         final = f"final success {c['success_rate'][-1]:.3f} at {c['env_steps'][-1]:.0f} env steps, {c['wall_s'][-1]:.0f} s"
-        print(f"{label}: " + (f"success >= {args.target:g} at {hit[0]:.0f} env steps, {hit[1]:.0f} s; " if hit
-                              else f"never reached {args.target:g}; ") + final)
+        line = f"{label}: " + (f"success >= {args.target:g} at {hit[0]:.0f} env steps, {hit[1]:.0f} s; " if hit
+                               else f"never reached {args.target:g}; ") + final
+        if any(v == v for v in c["eval_success_rate"]):
+            ref = time_to(c, args.target, "eval_success_rate")
+            line += ("; evaluator " + (f"success >= {args.target:g} at {ref[0]:.0f} env steps, {ref[1]:.0f} s" if ref
+                                       else f"never reached {args.target:g}"))
+        print(line)
     print(f"wrote {args.out}")
     return 0
 

@@ -117,6 +117,15 @@ def loop_config(plan: Plan, out: Path) -> LoopConfig:
         init_mean_action=cfg.init_action)
 
 
+def reference_course_env(plan: Plan, train_eval_envs: int):
+    """The progress evaluator's env of a `--course` run: the training env on the --terrain's own course (e.g.
+    `paper_x4`, whose success is the headline), while the training rows report the drawn courses; None (the
+    training env itself) without courses or evaluator."""
+    if plan.env_config.course is None or train_eval_envs <= 0:
+        return None
+    return training_env(env_lib.OP3Env(dataclasses.replace(plan.env_config, course=None)))
+
+
 def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None) -> dict:
     """Trains, evaluates and writes `config.out_dir` (see the module docstring); returns the summary ({} in the
     processes other than 0 of a multi-process run, which stop after training).
@@ -184,7 +193,7 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
     reporter = Reporter(plan, out, session, rows, state.start_env_steps, t_train, progress,
                          tb_purge_step=state.start_env_steps + 1 if state.previous is not None else None)
     common = dict(network_factory=network_factory(plan.network), randomization_fn=randomization_fn(environment),
-                  progress_fn=reporter)
+                  progress_fn=reporter, eval_env=reference_course_env(plan, cfg.train_eval_envs))
     if cfg.algo in LOOP_ALGOS:
         init_params = None
         if cfg.init_from is not None and not resuming:
@@ -319,7 +328,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="checkpoint every K updates (default: at each progress point)")
     p.add_argument("--num-evals", type=int, default=20, help="progress points (reports/evals) over training")
     p.add_argument("--train-eval-envs", type=int, default=0,
-                   help="envs of brax's evaluator at each progress point (0: off; ppo_brax always evaluates)")
+                   help="envs of brax's evaluator at each progress point (0: off; ppo_brax always evaluates); "
+                        "with --course it walks the --terrain's own course (eval_success_rate in metrics.csv)")
     p.add_argument("--time-budget", type=finite_float, default=None, metavar="SECONDS",
                    help="stop training after SECONDS of wall-clock (compile included), then evaluate and save "
                         "as usual; --resume continues it (not for ppo_brax)")

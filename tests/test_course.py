@@ -147,3 +147,23 @@ def test_every_training_episode_walks_its_own_course(course_env):
     assert np.isfinite(first).all()
     assert all(course.on_lattice(float(g), CONFIG.gap[0], CONFIG.gap_step) for c in courses for g in c[:, 0])
     assert all(((lv >= 0) & (lv < 3)).all() for lv in levels)
+
+
+def test_progress_evaluator_of_a_course_run_walks_the_terrains_own_course(tmp_path):
+    """`--course --train-eval-envs N`: training episodes draw courses, the evaluator walks `paper_x4` itself."""
+    from op3mjx import run_config, train
+    def plan(**kw):
+        return run_config.validate(run_config.RunConfig(algo="ppo", preprocess="raw", terrain="paper_x4", num_envs=4,
+                                                        timesteps=40, seed=0, out_dir=str(tmp_path / "run"), **kw))
+    assert train.reference_course_env(plan(course=True), 0) is None  # no evaluator
+    assert train.reference_course_env(plan(), 2) is None  # no courses: the training env is the reference
+    course_plan = plan(course=True, train_eval_envs=2)
+    evaluator = train.reference_course_env(course_plan, 2)
+    inner = evaluator.env
+    assert inner.config.course is None and course_plan.env_config.course is not None
+    assert dataclasses.replace(inner.config, course=course_plan.env_config.course) == course_plan.env_config
+    reference = scene.get_terrain("paper_x4")
+    x = jnp.asarray([0.1, 0.3, 0.6, 0.8, 1.05, 1.3])
+    np.testing.assert_allclose(np.asarray(jax.vmap(inner.ground_height)(x)), reference.height_at(np.asarray(x)), atol=1e-6)
+    state = jax.jit(evaluator.reset)(jax.random.PRNGKey(0))
+    assert "course_edges" not in state.info
