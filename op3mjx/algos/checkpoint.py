@@ -115,9 +115,10 @@ class Checkpointer:
         # this process alone: in a multi-process run one process (loop.train: process 0) reads and writes
         # checkpoints, so orbax must not wait at barriers for the others
         me = jax.process_index()
+        os.makedirs(self.directory, exist_ok=True)  # newer orbax refuses create=True with active_processes
         options = ocp.CheckpointManagerOptions(
             max_to_keep=max_to_keep, enable_async_checkpointing=False,
-            create=True, multiprocessing_options=ocp.options.MultiprocessingOptions(
+            create=False, multiprocessing_options=ocp.options.MultiprocessingOptions(
                 primary_host=me, active_processes={me}))
         self._manager = ocp.CheckpointManager(self.directory, options=options)
 
