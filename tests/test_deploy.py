@@ -514,7 +514,7 @@ def test_randomized_native_evaluation_runs_each_episode_in_the_mjx_draw(zero_pol
     nominal = evaluate.evaluate_mujoco(policy, "flat", episodes=2, seed=1, num_steps=2)
     assert np.abs(drawn.distance - nominal.distance).max() > 1e-3
 
-    reader = deploy.Policy.load(COMMITTED_POLICY)  # a trained policy: its action depends on the window
+    reader = deploy.Policy.load(REPO / "assets" / "policies" / "ppo_course_gpu")  # trained: acts on the window
     noisy = dataclasses.replace(weak, kp_scale=(1, 1), imu_noise_std=2.0, imu_bias_std=2.0)
     quiet = evaluate.evaluate_mujoco(reader, "flat", episodes=1, seed=0, num_steps=3)
     sensed = evaluate.evaluate_mujoco(reader, "flat", episodes=1, seed=0, num_steps=3, randomization=noisy)
@@ -536,13 +536,19 @@ def test_evaluate_cli_rejects_bad_stochastic_or_randomize(zero_policy_dir, capsy
     assert changed == dataclasses.replace(RandomizationConfig(), platform_height_scale=(0.05, 1.25))
 
 
-COMMITTED_POLICY = REPO / "assets" / "policies" / "ppo_course_gpu"
+SHIPPED_POLICIES = sorted(p for p in (REPO / "assets" / "policies").iterdir() if p.is_dir())
 
 
-def test_committed_policy_outwalks_the_default_gait_on_paper_x4(zero_policy_dir):
-    """The shipped PPO policy (from scratch on random courses), closed loop in native MuJoCo: it gets further up
-    the x4 staircase than the open-loop default gait (which falls at the first edge)."""
-    trained = evaluate.evaluate_mujoco(deploy.Policy.load(COMMITTED_POLICY), "paper_x4", episodes=3, seed=0)
+def test_the_shipped_policies_are_the_learned_generalists():
+    assert [p.name for p in SHIPPED_POLICIES] == ["ppo_course_gpu", "ppo_proprio_course_gpu"]
+    assert [deploy.Policy.load(p).observes_proprio for p in SHIPPED_POLICIES] == [False, True]
+
+
+@pytest.mark.parametrize("policy_dir", SHIPPED_POLICIES, ids=lambda p: p.name)
+def test_shipped_policy_outwalks_the_default_gait_on_paper_x4(policy_dir, zero_policy_dir):
+    """Each shipped PPO policy (from scratch on random courses), closed loop in native MuJoCo: it gets further
+    up the x4 staircase than the open-loop default gait (which falls at the first edge)."""
+    trained = evaluate.evaluate_mujoco(deploy.Policy.load(policy_dir), "paper_x4", episodes=3, seed=0)
     default = evaluate.evaluate_mujoco(deploy.Policy.load(zero_policy_dir), "paper_x4", episodes=3, seed=0)
     assert not trained.nonfinite.any()
     assert default.distance.max() < 0.3
