@@ -34,6 +34,7 @@ from op3mjx.env import EnvConfig
 
 REPO = Path(__file__).resolve().parent.parent
 POLICIES = REPO / "results" / "warm_start" / "policies"  # the clone-era policies whose numbers are recorded
+SHIPPED = REPO / "assets" / "policies"  # the learned generalists
 STEP_SCHEDULE = REPO / "results" / "oracle_gait_search" / "paper_x4.json"
 OFFSETS_41 = tuple(float(x) for x in np.round(np.linspace(-0.05, 0.05, 41), 4))  # m, 2.5 mm apart
 OFFSETS_11 = tuple(float(x) for x in np.round(np.linspace(-0.05, 0.05, 11), 4))  # m, 1 cm apart
@@ -129,11 +130,11 @@ def spread(values: Sequence[float], n: int) -> list[float]:
     return [values[i] for i in np.round(np.linspace(0, len(values) - 1, n)).astype(int)]
 
 
-def policy_successes(name: str, terrain: str) -> Callable[[int], int]:
-    """n native MuJoCo episodes of the archived policy results/warm_start/policies/<name> on `terrain`, in the physics it
-    was trained in: how many reach the finish line."""
+def policy_successes(name: str, terrain: str, folder: Path = POLICIES) -> Callable[[int], int]:
+    """n native MuJoCo episodes of the policy folder/<name> (default: the archived results/warm_start/policies) on
+    `terrain`, in the physics it was trained in: how many reach the finish line."""
     def measure(episodes: int) -> int:
-        policy = deploy.Policy.load(POLICIES / name)
+        policy = deploy.Policy.load(folder / name)
         return int(evaluate.evaluate_mujoco(policy, terrain, episodes=episodes, seed=EVAL_SEED).success.sum())
     return measure
 
@@ -159,11 +160,18 @@ def schedule_crossings(offsets: Sequence[float], climb_at: tuple[int, ...] | Non
 
 OLD_PHYSICS = scene.SimConfig(iterations=2, eulerdamp=True)  # the default before 2026-12-20
 
-# Recorded numbers and where they are written down: README.md's table of shipped policies and
-# results/warm_start/README.md (native MuJoCo, 128 episodes); for the oracle,
+# Recorded numbers and where they are written down: README.md's table of shipped policies (assets/policies;
+# results/course_recipe/ and results/sensing_proprio/) and results/warm_start/README.md (native MuJoCo, 128
+# episodes); for the oracle,
 # benchmarks/results/2026-12-20_oracle_step_schedule_per_offset.jsonl (41 start offsets), the docstring of
 # experiments/oracle_gait_search.py and results/oracle_gait_search/paper_x4_height_scales.json (11 start offsets).
 CHECKS = (
+    Check("ppo_course_gpu crosses paper_x4", 115, 128, policy_successes("ppo_course_gpu", "paper_x4", SHIPPED)),
+    Check("ppo_course_gpu walks flat ground", 128, 128, policy_successes("ppo_course_gpu", "flat", SHIPPED)),
+    Check("ppo_proprio_course_gpu crosses paper_x4", 121, 128,
+          policy_successes("ppo_proprio_course_gpu", "paper_x4", SHIPPED)),
+    Check("ppo_proprio_course_gpu walks flat ground", 128, 128,
+          policy_successes("ppo_proprio_course_gpu", "flat", SHIPPED)),
     Check("ppo_paper_x4_warm crosses paper_x4", 93, 128, policy_successes("ppo_paper_x4_warm", "paper_x4")),
     Check("ppo_paper_x4_warm walks flat ground", 0, 128, policy_successes("ppo_paper_x4_warm", "flat")),
     Check("clone_paper_x4 crosses paper_x4", 114, 128, policy_successes("clone_paper_x4", "paper_x4")),
