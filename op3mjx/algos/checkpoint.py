@@ -115,7 +115,7 @@ class Checkpointer:
         # this process alone: in a multi-process run one process (loop.train: process 0) reads and writes
         # checkpoints, so orbax must not wait at barriers for the others
         me = jax.process_index()
-        os.makedirs(self.directory, exist_ok=True)  # newer orbax refuses create=True with active_processes
+        os.makedirs(self.directory, exist_ok=True)  # orbax 0.12.4 refuses create=True with active_processes
         options = ocp.CheckpointManagerOptions(
             max_to_keep=max_to_keep, enable_async_checkpointing=False,
             create=False, multiprocessing_options=ocp.options.MultiprocessingOptions(
