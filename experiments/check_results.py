@@ -168,7 +168,7 @@ OLD_PHYSICS = scene.SimConfig(iterations=2, eulerdamp=True)  # the default befor
 CHECKS = (
     Check("ppo_course_gpu crosses paper_x4", 115, 128, policy_successes("ppo_course_gpu", "paper_x4", SHIPPED)),
     Check("ppo_course_gpu walks flat ground", 128, 128, policy_successes("ppo_course_gpu", "flat", SHIPPED)),
-    Check("ppo_proprio_course_gpu crosses paper_x4", 121, 128,
+    Check("ppo_proprio_course_gpu crosses paper_x4", 127, 128,
           policy_successes("ppo_proprio_course_gpu", "paper_x4", SHIPPED)),
     Check("ppo_proprio_course_gpu walks flat ground", 128, 128,
           policy_successes("ppo_proprio_course_gpu", "flat", SHIPPED)),
