@@ -10,6 +10,7 @@ a time, and shares the suite's persistent compile cache.
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import os
@@ -611,6 +612,24 @@ def test_report_only_rewrites_the_report_and_trains_nothing(killed_and_resumed, 
     assert "holds no sweep" in capsys.readouterr().err
     assert sweep.main([*E2E_ARGS, "--timesteps", "48", "--out", str(out), "--report-only"]) == 2
     assert "holds a different sweep" in capsys.readouterr().err
+
+
+def test_report_only_with_videos_films_each_algorithms_best_cell(killed_and_resumed, tmp_path, capsys):
+    out = tmp_path / "filmed"
+    shutil.copytree(killed_and_resumed["out"], out, ignore=shutil.ignore_patterns("checkpoints", "tb"))
+    assert sweep.main([*E2E_ARGS, "--out", str(out), "--report-only", "--no-figures", "--videos", "1"]) == 0
+    films = json.loads((out / "figures" / "videos.json").read_text())
+    rows = {(r["algo"], r["preprocess"]): float(r["success_rate"])
+            for r in csv.DictReader((out / "summary.csv").open()) if r["seed"]}
+    assert sorted(f["algo"] for f in films) == ["a2c", "ppo"]
+    for f in films:  # the best cell of its algorithm, filmed once on the sweep's terrain
+        assert f["held_success_rate"] == pytest.approx(max(v for (a, _), v in rows.items() if a == f["algo"]))
+        assert f["terrain"] == "flat" and f["tries"] == 1 and f["video"] == f"figures/video_{f['algo']}.mp4"
+        assert (out / f["video"]).stat().st_size > 0
+    assert "videos: " in capsys.readouterr().out
+    with pytest.raises(SystemExit) as exit_:
+        sweep.main([*E2E_ARGS, "--out", str(out), "--report-only", "--videos", "0"])
+    assert exit_.value.code == 2 and "must be >= 1" in capsys.readouterr().err
 
 
 def test_merge_from_copies_only_finished_cells_of_the_same_sweep(killed_and_resumed, tmp_path, capsys):

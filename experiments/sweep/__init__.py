@@ -1,10 +1,11 @@
 """The study's experiment grid: every algorithm x preprocessing, several seeds, trained and evaluated alike.
 
     python -m experiments.sweep                       # whole 3 x 4 grid, preset for this machine
-    python -m experiments.sweep --preset paper        # the GPU-scale run (3 seeds, 8192 envs)
+    python -m experiments.sweep --preset paper        # the GPU-scale run (3 seeds, 4096 envs, 6M env steps)
     python -m experiments.sweep --algos ppo,a2c --preprocess raw,wavelet --seeds 0,1 --preset smoke \\
         --out /tmp/sweep [--terrain paper] [--timesteps 64] [--num-envs 4] [--jobs 2] [--dry-run]
     python -m experiments.sweep --preset paper --seeds 0 --out results/paper --report-only   # tables only
+    python -m experiments.sweep --preset paper --out results/paper --report-only --videos    # + a film per algo
     python -m experiments.sweep --scenario vibrating   # every cell trains and evaluates in that scenario
 
 Each cell (algorithm, preprocessing, seed) is one `op3mjx.train.run` in OUT/cells/<algo>_<prep>_s<seed>/;
@@ -38,6 +39,8 @@ Outputs in OUT (default results/sweep_<preset>/):
   summary.md      Tables 3-5 in the paper's format with our extra columns, the paper's numbers side by
                   side, and each of the paper's claims marked reproduced / not reproduced / inconclusive
   figures/*.png   reward curves, acceleration records before/after training, gait parameters, success
+  figures/video_<algo>.mp4, videos.json   with --videos: a native film of each algorithm's best cell
+                  (`experiments.videos`), the first of --videos start offsets that crosses, else the last
   baseline.json   the default gait's evaluation
   records/*.npz   per-step records (acc windows, gait parameters, trunk x) of evaluation episode 0
   cells/*/        the train.run directories; logs/*.log  per-cell output when cells run in parallel

@@ -76,6 +76,13 @@ def device_slots(backend: str, n_devices: int, jobs_requested: int | None, prese
     return jobs, ids, note
 
 
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m experiments.sweep", formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -104,6 +111,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="JAX persistent compilation cache folder, or 'none' (default %(default)s; "
                         "JAX_COMPILATION_CACHE_DIR takes precedence)")
     p.add_argument("--no-figures", action="store_true", help="skip the figures")
+    p.add_argument("--videos", type=_positive_int, nargs="?", const=8, default=0, metavar="TRIES",
+                   help="also film one native-MuJoCo episode per algorithm, of its best cell: the first of TRIES "
+                        "(default 8) held start offsets that crosses, else the last (figures/video_<algo>.mp4, "
+                        "experiments.videos; needs an OpenGL backend: on a GPU host without one, add them later "
+                        "with --report-only --videos)")
     p.add_argument("--success-target", type=tables.success_target_arg, default=tables.DEFAULT_SUCCESS_TARGET,
                    help="success rate on the held episodes (mean over seeds) at which a cell walks; summary.md "
                         "names every cell below it (default %(default)s; the report only, not the training)")
@@ -173,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.report_only or args.merge_from:
         return report_only(plan, figures=not args.no_figures,
                            merge_from=Path(args.merge_from) if args.merge_from else None,
-                           success_target=args.success_target)
+                           success_target=args.success_target, videos=args.videos)
     t0 = time.time()
     try:
         lock = acquire_lock(plan.out)
@@ -187,7 +199,8 @@ def main(argv: list[str] | None = None) -> int:
         raw_cfg = dataclasses.replace(plan.cells[0].run_config, preprocess="raw")
         validate(raw_cfg)  # bad settings fail here, before any worker starts
         failures = execute(plan, config, raw_cfg)  # the baseline: the cells' env and network, weights zeroed
-        write_report(plan, config, figures=not args.no_figures, t0=t0, success_target=args.success_target)
+        write_report(plan, config, figures=not args.no_figures, t0=t0, success_target=args.success_target,
+                     videos=args.videos)
     finally:
         lock.unlink(missing_ok=True)
     if plan.small_scale:

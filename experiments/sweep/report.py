@@ -15,10 +15,12 @@ from pathlib import Path
 from experiments import figures as figures_lib
 from experiments import paper_results as paper
 from experiments import tables
+from experiments import videos as videos_lib
 from experiments.sweep.plan import (Cell, Plan, acquire_lock, check_out_dir, read_cell_summary, record_done,
                                     rerun_command)
 from experiments.sweep.presets import (BASELINE_FILE, BASELINE_RECORD, CELLS_DIR, CONFIG_FILE, FIGURES_DIR,
-                                       RECORDS_DIR, SUMMARY_CSV, SUMMARY_MD, SweepError, fmt_s, log_line)
+                                       POLICY_EXPORT_DIR, RECORDS_DIR, SUMMARY_CSV, SUMMARY_MD, SweepError, fmt_s,
+                                       log_line)
 from op3mjx import provenance, run_io
 from op3mjx.run_dir import CHECKPOINT_SUBDIR, PORTABLE_CHECKPOINT_SUBDIR, TB_DIR, checkpointed_update
 
@@ -77,9 +79,10 @@ def write_summaries(plan: Plan, config: dict, success_target: float = tables.DEF
 
 
 def write_report(plan: Plan, config: dict, figures: bool, t0: float,
-                 success_target: float = tables.DEFAULT_SUCCESS_TARGET) -> list[dict]:
+                 success_target: float = tables.DEFAULT_SUCCESS_TARGET, videos: int = 0) -> list[dict]:
     """summary.csv, summary.md and (if `figures`) figures/*.png from what is finished in plan.out; a cell walks
-    when its mean success rate is at least `success_target`."""
+    when its mean success rate is at least `success_target`. `videos` > 0: also one native film per algorithm
+    of its best cell, the first crossing of that many tries (`experiments.videos.sweep_videos`), in figures/."""
     rows = write_summaries(plan, config, success_target)
     paths = []
     if figures:
@@ -87,6 +90,12 @@ def write_report(plan: Plan, config: dict, figures: bool, t0: float,
     log_line(f"wrote {plan.out / SUMMARY_CSV}, {plan.out / SUMMARY_MD}"
              + (f" and {len(paths)} figures in {plan.out / FIGURES_DIR}" if paths else "")
              + f" ({fmt_s(time.time() - t0)})")
+    if videos:
+        films = videos_lib.sweep_videos(plan.out, rows, plan.out / FIGURES_DIR, POLICY_EXPORT_DIR, tries=videos)
+        log_line("videos: " + (", ".join(f"{f['algo']} / {f['preprocess']} s{f['seed']}: " + (
+            f"not filmed ({f['error']})" if "error" in f else
+            f"{f['video']}, {'crossed' if f['crossed'] else 'did not cross'} at try {f['tries']}")
+            for f in films) or "none (no exported policy)"))
     return rows
 
 
@@ -148,7 +157,7 @@ def merge_cells(plan: Plan, src: Path) -> list[str]:
 
 
 def report_only(plan: Plan, figures: bool, merge_from: Path | None = None,
-                success_target: float = tables.DEFAULT_SUCCESS_TARGET) -> int:
+                success_target: float = tables.DEFAULT_SUCCESS_TARGET, videos: int = 0) -> int:
     """--report-only: the report of the cells finished in plan.out, trained by this or other machines; trains
     nothing and leaves config.json as it is. summary.md says where it was written and gives the command for
     this folder. --merge-from DIR: first copies in what merge_cells takes from DIR, and config.json notes it."""
@@ -174,7 +183,8 @@ def report_only(plan: Plan, figures: bool, merge_from: Path | None = None,
         # the grid of this command, as the Rerun line: config.json's is that of the last sweep that trained here
         here = {"device": provenance.environment_info()["device"], "grid": plan.grid,
                 "command": rerun_command(plan)}
-        rows = write_report(plan, {**config, **here}, figures=figures, t0=t0, success_target=success_target)
+        rows = write_report(plan, {**config, **here}, figures=figures, t0=t0, success_target=success_target,
+                            videos=videos)
     finally:
         lock.unlink(missing_ok=True)
     log_line(f"report of {sum(not tables.is_baseline(r) for r in rows)} of {len(plan.cells)} cells "
