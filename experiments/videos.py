@@ -52,14 +52,13 @@ def film_crossing(policy_dir: str | Path, terrain: str, path: str | Path, seed: 
 def best_cell_per_algo(rows: Sequence[Mapping[str, Any]]) -> dict[str, Mapping[str, Any]]:
     """For each algorithm of the sweep's summary rows (the default-gait baseline left out), its row with the
     highest held success rate, ties broken by mean distance."""
+    def rank(r):
+        return (r.get("success_rate") or 0.0, r.get("mean_distance_m") or 0.0)
+
     best: dict[str, Mapping[str, Any]] = {}
     for r in rows:
-        if r.get("seed") is None:  # the baseline row
-            continue
-        key = (r.get("success_rate") or 0.0, r.get("mean_distance_m") or 0.0)
-        old = best.get(r["algo"])
-        if old is None or key > (old.get("success_rate") or 0.0, old.get("mean_distance_m") or 0.0):
-            best[r["algo"]] = r
+        if r.get("seed") is not None and (r["algo"] not in best or rank(r) > rank(best[r["algo"]])):
+            best[r["algo"]] = r  # seed None: the baseline row
     return best
 
 
