@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import math
 import sys
 from pathlib import Path
 
@@ -52,6 +53,10 @@ def time_to(curve: dict[str, list[float]], target: float, key: str = "success_ra
     return None
 
 
+def _reached(hit: tuple[float, float] | None, target: float) -> str:
+    return f"success >= {target:g} at {hit[0]:.0f} env steps, {hit[1]:.0f} s" if hit else f"never reached {target:g}"
+
+
 def plot(curves: dict[str, dict[str, list[float]]], out: str | Path, title: str = "", target: float | None = None):
     """A 2 x 2 figure: success and return against env steps and wall-clock."""
     import matplotlib
@@ -59,7 +64,7 @@ def plot(curves: dict[str, dict[str, list[float]]], out: str | Path, title: str 
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharey="row")
     for label, c in curves.items():
-        evaluated = [i for i, v in enumerate(c["eval_success_rate"]) if v == v]
+        evaluated = [i for i, v in enumerate(c["eval_success_rate"]) if not math.isnan(v)]
         for col, x in enumerate(("env_steps", "wall_s")):
             line, = axes[0, col].plot(c[x], c["success_rate"], marker=".", label=label)
             axes[1, col].plot(c[x], c["episode_return"], marker=".", label=label)
@@ -105,14 +110,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     plot(curves, args.out, args.title, args.target)
     for label, c in curves.items():
-        hit = time_to(c, args.target)
         final = f"final success {c['success_rate'][-1]:.3f} at {c['env_steps'][-1]:.0f} env steps, {c['wall_s'][-1]:.0f} s"
-        line = f"{label}: " + (f"success >= {args.target:g} at {hit[0]:.0f} env steps, {hit[1]:.0f} s; " if hit
-                               else f"never reached {args.target:g}; ") + final
-        if any(v == v for v in c["eval_success_rate"]):
-            ref = time_to(c, args.target, "eval_success_rate")
-            line += ("; evaluator " + (f"success >= {args.target:g} at {ref[0]:.0f} env steps, {ref[1]:.0f} s" if ref
-                                       else f"never reached {args.target:g}"))
+        line = f"{label}: {_reached(time_to(c, args.target), args.target)}; {final}"
+        if not all(math.isnan(v) for v in c["eval_success_rate"]):
+            line += f"; evaluator {_reached(time_to(c, args.target, 'eval_success_rate'), args.target)}"
         print(line)
     print(f"wrote {args.out}")
     return 0

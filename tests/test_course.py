@@ -1,6 +1,7 @@
 """Course randomisation (op3mjx.course): draws inside their lattice, the curriculum, the held-out suite off it,
 and an env whose fall detection, finish line and physics follow the drawn course, episode by episode."""
 
+import csv
 import dataclasses
 
 import jax
@@ -175,7 +176,6 @@ def test_the_recipe_improves_over_its_start_on_random_courses(tmp_path):
     gait steps. The deterministic policy, evaluated on `paper_x4` in 8 episodes before and after (brax's
     evaluator), goes further and earns more (measured: return -41.4 -> -39.4, distance 0.158 -> 0.188 m, rising
     at each of 5 progress points)."""
-    import csv
     from op3mjx import train
     out = tmp_path / "run"
     assert train.main(["--algo", "ppo", "--preprocess", "raw", "--terrain", "paper_x4", "--course", "--num-envs", "8",
