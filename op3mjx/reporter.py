@@ -23,8 +23,15 @@ METRIC_COLUMNS = (
     "fall_rate", "timeout_rate", "nonfinite_rate", "distance_m", "reward_forward", "reward_lateral",
     "reward_descent", "reward_acc_std", "reward_fall_remaining", "reward_success_bonus",
     "eval_episode_return", "eval_success_rate", "eval_distance_m",
+    "policy_kl", "v_loss", "policy_grad_norm", "value_grad_norm",
 )
 REWARD_TERMS = env_lib.REWARD_TERMS
+# the update's diagnostics (mean over the updates since the last report; blank where the algorithm does not
+# report one): column -> the loop's metric names that give it, first found wins. policy_kl: KL(before || after)
+# of the update (A2C, TRPO: exact, nats per state; PPO: brax's `kl_mean`, the mean over its minibatches);
+# v_loss: the value loss; the gradient norms before clipping (A2C: each network's; TRPO: the policy's).
+UPDATE_DIAGNOSTICS = {"policy_kl": ("policy_kl", "kl_mean"), "v_loss": ("v_loss",),
+                      "policy_grad_norm": ("policy_grad_norm",), "value_grad_norm": ("value_grad_norm",)}
 
 
 def finite(x: Any) -> float | None:
@@ -66,6 +73,9 @@ def metrics_row(metrics: dict, env_steps: int, plan: Plan, session: int, session
                    fall_rate=finite(m.get(p + "fell")), timeout_rate=finite(m.get(p + "timeout")),
                    nonfinite_rate=finite(m.get(p + "nonfinite")), distance_m=finite(m.get(p + "distance")),
                    **{f"reward_{t}": finite(m.get(p + t)) for t in REWARD_TERMS})
+    if plan.config.algo in LOOP_ALGOS:
+        row.update({column: next((finite(m[f"training/{k}"]) for k in keys if f"training/{k}" in m), None)
+                    for column, keys in UPDATE_DIAGNOSTICS.items()})
     elif plan.config.algo not in LOOP_ALGOS and "eval/episode_reward" in m:  # ppo_brax: brax's evaluator
         p = "eval/episode_"
         row.update(source="eval", episodes=None, episode_return=finite(m.get(p + "reward")),

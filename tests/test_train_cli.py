@@ -123,6 +123,9 @@ def test_tiny_run_writes_the_run_dir(tiny_run):
     assert list(rows[0]) == list(train.METRIC_COLUMNS)
     assert [int(r["env_steps"]) for r in rows] == list(range(PER_UPDATE, TIMESTEPS + 1, PER_UPDATE))
     assert all(float(r["steps_per_s"]) > 0 for r in rows)
+    # the update's diagnostics: PPO reports its KL estimate and value loss, not per-network gradient norms
+    assert all(math.isfinite(float(r["policy_kl"])) and float(r["v_loss"]) > 0 for r in rows)
+    assert all(r["policy_grad_norm"] == r["value_grad_norm"] == "" for r in rows)
     ended = [r for r in rows if r["episodes"] and float(r["episodes"]) > 0]
     assert ended and all(math.isfinite(float(r["episode_return"])) for r in ended)
     # Every episode either falls or runs to the time limit (5 steps): an auto-reset that carried the env's
