@@ -46,7 +46,8 @@ class RunConfig:
       learning curve then comes from the training episodes). ppo_brax always evaluates (with
       train_eval_envs or eval_episodes envs). With `course` the evaluator walks the terrain's own course
       (`paper_x4`: the reference), the training episodes the drawn ones.
-    eval_episodes / eval_seed: the final deterministic evaluation (`op3mjx.rollout.evaluate`).
+    eval_episodes / eval_seed: the final deterministic evaluation (`op3mjx.rollout.evaluate`), on the terrain's
+      own course, with `course` too.
     time_budget_s: the training loop stops (with a checkpoint) at its first stop after this many seconds and
       the run is then evaluated and saved as if complete, with `stopped_by_time_budget` in the summary;
       `--resume` continues it towards `timesteps`. Not part of the run's identity.

@@ -47,7 +47,9 @@ Run directory (`out_dir`)::
                        env config)
     policy_check.npz   observations and the trained policy's deterministic actions on them (reload check)
     eval_record.npz    the final evaluation's episode 0, step by step (`EvalResult.episode_record_npz`)
-    summary.json       written last, only when the run completed: timings, throughput, final eval
+    summary.json       written last, only when the run completed: timings, throughput, final eval (on
+                       `eval_terrain`, the --terrain's own course, also for --course runs; summaries
+                       without that key, from before it, evaluated a --course run on drawn courses)
 
 Several processes (one per host, `op3mjx.distributed`, docs/cluster.md) train one run: `--num-envs` is their
 total, and process 0 alone writes `--out` (the others train in a scratch directory that is removed).
@@ -117,13 +119,19 @@ def loop_config(plan: Plan, out: Path) -> LoopConfig:
         init_mean_action=cfg.init_action)
 
 
+def reference_env(plan: Plan) -> env_lib.OP3Env:
+    """The env on the --terrain's own course (e.g. `paper_x4`, whose success is the headline): what the final
+    evaluation walks, and a `--course` run's progress evaluator, while its training rows report the drawn
+    courses. Without `--course` it is the training env's config."""
+    return env_lib.OP3Env(dataclasses.replace(plan.env_config, course=None))
+
+
 def reference_course_env(plan: Plan, train_eval_envs: int):
-    """The progress evaluator's env of a `--course` run: the training env on the --terrain's own course (e.g.
-    `paper_x4`, whose success is the headline), while the training rows report the drawn courses; None (the
+    """The progress evaluator's env of a `--course` run (`reference_env`, wrapped for training); None (the
     training env itself) without courses or evaluator."""
     if plan.env_config.course is None or train_eval_envs <= 0:
         return None
-    return training_env(env_lib.OP3Env(dataclasses.replace(plan.env_config, course=None)))
+    return training_env(reference_env(plan))
 
 
 def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None) -> dict:
@@ -242,11 +250,12 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
     np.savez(buf, obs=probe_obs, actions=policy_actions(policy, probe_obs))
     run_io.atomic_write_bytes(out / POLICY_CHECK_FILE, buf.getvalue())
 
-    # final deterministic evaluation on held episodes
+    # final deterministic evaluation on held episodes of the --terrain's own course (with --course too)
     t_eval = time.time()
+    eval_env = environment if plan.env_config.course is None else reference_env(plan)
     # the weights as an argument, not constants: runs with the same env and policy network (other algorithms,
     # seeds, a resumed run) share one compiled evaluation through the persistent compile cache
-    result = rollout.evaluate(environment, deterministic_policy(make_policy), num_episodes=cfg.eval_episodes,
+    result = rollout.evaluate(eval_env, deterministic_policy(make_policy), num_episodes=cfg.eval_episodes,
                               seed=cfg.eval_seed, record_episodes=1, params=(params[0], params[1]))
     eval_summary = result.summary()
     eval_time = time.time() - t_eval
@@ -276,7 +285,8 @@ def run(config: RunConfig, progress: bool = True, argv: list[str] | None = None)
         "final_train_metrics": {k: v if v is None or isinstance(v, (int, float)) else finite(v)
                                 for k, v in (rows[-1] if rows else {}).items()
                                 if k not in ("session", "timestamp", "source")},
-        "eval": eval_summary, "eval_episodes": cfg.eval_episodes, "eval_seed": cfg.eval_seed,
+        "eval": eval_summary, "eval_terrain": cfg.terrain, "eval_episodes": cfg.eval_episodes,
+        "eval_seed": cfg.eval_seed,
         "device": env_info["device"],
     }
     summary = run_io.jsonable(summary)
@@ -416,8 +426,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 1
     ev = summary["eval"]
-    print(f"done: {args.out}: {summary['env_steps']} env steps in {summary['training_time_s']:.1f} s; eval "
-          f"success {ev['success_rate']:.2f}, return {ev['mean_return']:.2f}, distance {ev['mean_distance_m']:.3f} m"
+    print(f"done: {args.out}: {summary['env_steps']} env steps in {summary['training_time_s']:.1f} s; eval on "
+          f"{summary['eval_terrain']}: success {ev['success_rate']:.2f}, return {ev['mean_return']:.2f}, distance {ev['mean_distance_m']:.3f} m"
           + (f" (stopped by --time-budget {summary['time_budget_s']:g} s; --resume continues it)"
              if summary.get("stopped_by_time_budget") else ""))
     return 0

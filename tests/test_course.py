@@ -3,6 +3,7 @@ and an env whose fall detection, finish line and physics follow the drawn course
 
 import csv
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -170,14 +171,20 @@ def test_progress_evaluator_of_a_course_run_walks_the_terrains_own_course(tmp_pa
     assert "course_edges" not in state.info
 
 
-def test_the_recipe_improves_over_its_start_on_random_courses(tmp_path):
+def test_the_recipe_improves_over_its_start_on_random_courses(tmp_path, monkeypatch):
     """The README's training recipe, shrunk to a CPU: PPO from scratch with Table 2's per-update settings, the
     rollout shape of the recipe (unroll 10), a new course every episode, 16 updates of 8 envs, episodes of 3
     gait steps. The deterministic policy, evaluated on `paper_x4` in 8 episodes before and after (brax's
     evaluator), goes further and earns more (measured: return -41.4 -> -39.4, distance 0.158 -> 0.188 m, rising
-    at each of 5 progress points)."""
-    from op3mjx import train
+    at each of 5 progress points). The final evaluation walks `paper_x4` itself, not drawn courses."""
+    from op3mjx import rollout, train
     out = tmp_path / "run"
+    final_eval_envs = []
+    evaluate = rollout.evaluate
+    def spy(env, *args, **kwargs):
+        final_eval_envs.append(env)
+        return evaluate(env, *args, **kwargs)
+    monkeypatch.setattr(rollout, "evaluate", spy)
     assert train.main(["--algo", "ppo", "--preprocess", "raw", "--terrain", "paper_x4", "--course", "--num-envs", "8",
                        "--set", "unroll_length=10", "--timesteps", "1280", "--train-eval-envs", "8", "--num-evals", "2",
                        "--episode-steps", "3", "--eval-episodes", "2", "--seed", "0", "--no-progress",
@@ -187,3 +194,7 @@ def test_the_recipe_improves_over_its_start_on_random_courses(tmp_path):
     assert (int(first["env_steps"]), int(last["env_steps"])) == (0, 1280)
     assert float(last["eval_episode_return"]) > float(first["eval_episode_return"]) + 1.0
     assert float(last["eval_distance_m"]) > float(first["eval_distance_m"]) + 0.015
+    (env,) = final_eval_envs
+    assert env.config.course is None and env.config.terrain == "paper_x4"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["eval_terrain"] == "paper_x4" and summary["eval"]["episodes"] == 2
