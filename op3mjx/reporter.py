@@ -76,7 +76,7 @@ def metrics_row(metrics: dict, env_steps: int, plan: Plan, session: int, session
     if plan.config.algo in LOOP_ALGOS:
         row.update({column: next((finite(m[f"training/{k}"]) for k in keys if f"training/{k}" in m), None)
                     for column, keys in UPDATE_DIAGNOSTICS.items()})
-    elif plan.config.algo not in LOOP_ALGOS and "eval/episode_reward" in m:  # ppo_brax: brax's evaluator
+    if plan.config.algo not in LOOP_ALGOS and "eval/episode_reward" in m:  # ppo_brax: brax's evaluator
         p = "eval/episode_"
         row.update(source="eval", episodes=None, episode_return=finite(m.get(p + "reward")),
                    episode_length=finite(m.get("eval/avg_episode_length")),

@@ -427,7 +427,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     ev = summary["eval"]
     print(f"done: {args.out}: {summary['env_steps']} env steps in {summary['training_time_s']:.1f} s; eval on "
-          f"{summary['eval_terrain']}: success {ev['success_rate']:.2f}, return {ev['mean_return']:.2f}, distance {ev['mean_distance_m']:.3f} m"
+          f"{summary['eval_terrain']}: success {ev['success_rate']:.2f}, return {ev['mean_return']:.2f}, "
+          f"distance {ev['mean_distance_m']:.3f} m"
           + (f" (stopped by --time-budget {summary['time_budget_s']:g} s; --resume continues it)"
              if summary.get("stopped_by_time_budget") else ""))
     return 0
