@@ -75,7 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "op3mjx.randomize's defaults; FIELD=VALUE changes one, e.g. kp_scale=0.9,1.1)")
     p.add_argument("--courses", action="store_true",
                    help="also the held-out course suite (op3mjx.course.heldout_suite: moved edges, other depths, "
-                        "other heights, flat, paper_x4), success per family")
+                        "other heights, more platforms, flat, paper_x4), success per family")
     p.add_argument("--course-seed", type=int, default=0, help="seed of the held-out suite's random courses")
     p.add_argument("--note", default="", help="a line written at the top of report.md")
     p.add_argument("--jax-cache", default=os.path.join("~", ".cache", "op3mjx", "jax_cache"),

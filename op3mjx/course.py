@@ -135,7 +135,7 @@ def terrain(edges, heights, base: scene.TerrainConfig, name: str = "course") -> 
 
 
 # ----- the held-out suite -----
-HELDOUT_FAMILIES = ("paper_x4", "moved_edges", "other_depths", "other_heights", "flat")
+HELDOUT_FAMILIES = ("paper_x4", "moved_edges", "other_depths", "other_heights", "more_platforms", "flat")
 
 
 def heldout_suite(config: CourseConfig = CourseConfig(), seed: int = 0,
@@ -147,6 +147,10 @@ def heldout_suite(config: CourseConfig = CourseConfig(), seed: int = 0,
     other_depths: paper_x4's heights on platforms of off-lattice depths (each its own), first edge off-lattice.
     other_heights: random orders of off-lattice heights (odd half-steps of `height_step`, ups and downs),
       on the paper depths, first edge off-lattice; seeded by `seed`.
+    more_platforms: longer courses than training draws (`slots` + 1 and + 2 platforms, half of the family
+      each), off-lattice heights on the paper depths, first edge off-lattice; seeded by `seed` (drawn after
+      the other families, so adding it left their courses as they were). Native MuJoCo builds any number of
+      platforms; an MJX env of a course run has `slots` of them.
     flat: the flat floor over the paper course's length.
     """
     base = scene.get_terrain("paper_x4")
@@ -170,6 +174,14 @@ def heldout_suite(config: CourseConfig = CourseConfig(), seed: int = 0,
         suite["other_heights"].append(dataclasses.replace(
             base, name=f"heights_{k}", gap=float(gaps[rng.integers(len(gaps))]), height_scale=1.0,
             platform_heights=h))
+    suite["more_platforms"] = []
+    for k in range(per_family):
+        count = config.slots + 1 + (2 * k) // per_family
+        h = tuple(float(v) for v in rng.choice(heights, count))
+        suite["more_platforms"].append(dataclasses.replace(
+            base, name=f"platforms{count}_{k}", gap=float(gaps[rng.integers(len(gaps))]), height_scale=1.0,
+            platform_heights=h, platform_depths=(base.platform_depth,) * count,
+            colours=tuple(scene.PAPER_COLOURS[i % len(scene.PAPER_COLOURS)] for i in range(count))))
     return suite
 
 

@@ -81,8 +81,14 @@ def test_heldout_suite_never_overlaps_the_training_lattice():
                 assert course.overlaps_training(t, CONFIG)
             else:
                 assert not course.overlaps_training(t, CONFIG), (family, t)
-    heights = np.concatenate([t.heights for t in suite["other_heights"]])
-    assert not any(course.on_lattice(h, CONFIG.height[0], CONFIG.height_step) for h in heights)
+    for family in ("other_heights", "more_platforms"):
+        heights = np.concatenate([t.heights for t in suite[family]])
+        assert not any(course.on_lattice(h, CONFIG.height[0], CONFIG.height_step) for h in heights)
+        assert heights.min() > CONFIG.height[0] and heights.max() < CONFIG.height[1]  # inside the range
+    # longer courses than training draws: one and two platforms more than the model's slots
+    counts = [len(t.platform_heights) for t in suite["more_platforms"]]
+    assert sorted(set(counts)) == [CONFIG.slots + 1, CONFIG.slots + 2]
+    assert all(len(t.depths) == n and len(t.colours) == n for t, n in zip(suite["more_platforms"], counts))
     assert len({t.name for ts in suite.values() for t in ts}) == sum(map(len, suite.values()))
     # a different seed, different random courses; the same seed, the same suite
     assert course.heldout_suite(CONFIG, seed=1)["other_heights"] != suite["other_heights"]
