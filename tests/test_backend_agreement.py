@@ -57,3 +57,4 @@ def test_a_deterministic_backend_agrees_with_itself(tmp_path, capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["episodes"] == 2 and out["only_a"] == out["only_b"] == 0 and out["mcnemar_p"] == 1.0
     assert out["both"] + out["neither"] == 2
+    assert out["mean_fall_distance_m"][0] == out["mean_fall_distance_m"][1]  # the same episodes, step for step
